@@ -166,10 +166,17 @@ def test_same_seed_gives_the_same_weights(tmp_path):
         return [",".join(c for j, c in enumerate(line.split(",")) if j != 2)
                 for line in (p / "episodes.csv").read_text().splitlines()]
     assert strip(tmp_path / "a") == strip(tmp_path / "b")
-    r3 = train(preset, "paper", 300, 4, tmp_path / "c", progress=False)
+    r3 = train(preset, "paper", 300, 4, tmp_path / "c", progress=False, keep_checkpoints=True)
     c = load_checkpoint(tmp_path / "c" / "last.pt")
     assert not torch.equal(c["agent"]["q"]["net.0.weight"], a["agent"]["q"]["net.0.weight"])
     assert r3.best_step > 0 and (tmp_path / "c" / "best.pt").exists()
+    # keep_checkpoints: one snapshot per evaluation, best.pt among them
+    eval_steps = {int(line.split(",")[0]) for line in (tmp_path / "c" / "eval.csv").read_text().splitlines()[1:]}
+    kept = {int(f.stem.split("-")[1]) for f in (tmp_path / "c" / "evals").glob("step-*.pt")}
+    assert kept == eval_steps and r3.best_step in kept
+    best, same = (load_checkpoint(tmp_path / "c" / n) for n in ("best.pt", f"evals/step-{r3.best_step}.pt"))
+    assert all(torch.equal(v, same["q"][k]) for k, v in best["q"].items())
+    assert not (tmp_path / "a" / "evals").exists()
 
 
 @pytest.mark.timeout(120)

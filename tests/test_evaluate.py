@@ -159,3 +159,43 @@ def test_shield_turns_a_policy_that_only_drives_straight_away_from_walls():
     assert sum(r.outcome == "collision" for r in shielded) < sum(r.outcome == "collision" for r in plain)
     assert sum(r.shield_overrides for r in shielded) > 0 and all(r.shield_overrides == 0 for r in plain)
     assert [r.start for r in plain] == [r.start for r in shielded]  # the same episodes
+
+
+def _dead_end_scan(half_width_m: float, depth_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """A 1-degree RPLidar scan (clockwise degrees, mm) from the mouth of a dead-end corridor: side walls at
+    y = +-half_width_m, an end wall at x = depth_m, robot at the origin facing +x."""
+    ang = np.arange(0, 360, 1.0)
+    bearing = -np.radians(ang)  # robot frame, counter-clockwise
+    c, s = np.cos(bearing), np.sin(bearing)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        to_end = np.where(c > 1e-9, depth_m / c, np.inf)
+        to_end = np.where(np.abs(to_end * s) <= half_width_m, to_end, np.inf)
+        to_side = np.where(np.abs(s) > 1e-9, half_width_m / np.abs(s), np.inf)
+        to_side = np.where(to_side * c <= depth_m, to_side, np.inf)
+    r = np.minimum(to_end, to_side)
+    return ang, np.where(r < 6.0, r * 1000.0, 0.0)
+
+
+def test_dwa2_rejects_a_clear_arc_that_ends_in_a_dead_end():
+    from training.baselines import make_baseline
+
+    ang, dist = _dead_end_scan(0.4, 0.7)
+    obs = build_observation(ang, dist, None, (0, 0, 0), (3.0, 0.0), CONTRACT.observation)
+    straight = CONTRACT.actions.omega_rad_s.index(0.0)
+    one_stage, one_scores = make_baseline("dwa", CONTRACT).act(obs)
+    two_stage, two_scores = make_baseline("dwa2", CONTRACT).act(obs)
+    # plain DWA: 1.2 s straight on is clear, so it drives deeper into the corridor, towards the goal
+    assert one_stage == straight and np.isfinite(one_scores[straight])
+    # two stages: after 0.6 s straight on no move is clear any more, so it turns while it still can
+    assert not np.isfinite(two_scores[straight])
+    assert two_stage != straight and np.isfinite(two_scores[two_stage])
+    # in the open both agree with the goal's side
+    obs = build_observation(ang, np.zeros_like(ang), None, (0, 0, 0), (0.0, 2.0), CONTRACT.observation)
+    assert CONTRACT.actions.omega_rad_s[make_baseline("dwa2", CONTRACT).act(obs)[0]] > 0
+
+
+def test_dwa2_reaches_goals_in_the_paper_room():
+    from training.baselines import make_baseline
+
+    m = summarise(evaluate_policy(make_baseline("dwa2", CONTRACT), "paper", get_preset("paper"), 6, 0))
+    assert m["success_rate"] >= 0.8

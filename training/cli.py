@@ -41,6 +41,8 @@ def train_command(argv: list[str]) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a preset field, e.g. --set learning_rate=3e-4 (repeatable)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--keep-checkpoints", action="store_true",
+                    help="save every evaluated network as OUT/evals/step-N.pt, for choosing one afterwards")
     args = ap.parse_args(argv)
     if args.steps < 1:
         ap.error("--steps must be >= 1")
@@ -62,7 +64,8 @@ def train_command(argv: list[str]) -> int:
     try:
         overrides = dict(parse_override(x) for x in args.set) if args.resume else None
         res = train(preset, args.world, args.steps, args.seed, args.out, resume=args.resume,
-                    progress=not args.no_progress, resume_overrides=overrides)
+                    progress=not args.no_progress, resume_overrides=overrides,
+                    keep_checkpoints=args.keep_checkpoints)
     except (FileExistsError, FileNotFoundError) as e:
         print(f"lidarpilot train: {e}", file=sys.stderr)
         return 2
@@ -82,8 +85,8 @@ def evaluate_command(argv: list[str]) -> int:
         description="Evaluate an exported ONNX model (through the runtime's loader) or a classical "
                     "controller on seeded one-goal episodes.")
     ap.add_argument("--model", help="FILE.onnx (required unless --policy dwa/vfh)")
-    ap.add_argument("--policy", default="onnx", choices=["onnx", "dwa", "vfh"],
-                    help="onnx: the model file; dwa / vfh: classical reactive controllers")
+    ap.add_argument("--policy", default="onnx", choices=["onnx", "dwa", "dwa2", "vfh"],
+                    help="onnx: the model file; dwa / dwa2 / vfh: classical reactive controllers")
     ap.add_argument("--world", default="paper", type=_world_arg, help="paper | random | FILE.toml")
     ap.add_argument("--episodes", type=int, default=500)
     ap.add_argument("--seed", type=int, default=0)

@@ -124,11 +124,14 @@ def train(
     resume: bool = False,
     progress: bool = True,
     resume_overrides: dict[str, Any] | None = None,
+    keep_checkpoints: bool = False,
 ) -> TrainResult:
     """Train for `steps` env steps (summed over parallel envs). See the module docstring for outputs.
 
     resume_overrides: preset fields to change when resuming (a second phase, e.g. a lower learning rate);
-    the run's config.json and checkpoints record the values in force."""
+    the run's config.json and checkpoints record the values in force.
+    keep_checkpoints: also save every evaluated network as evals/step-N.pt (the format of best.pt), so a
+    model can be chosen afterwards on a held-out validation set rather than on the noisy in-training score."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path, replay_path, best_path = out / "last.pt", out / "replay.pt", out / "best.pt"
@@ -245,11 +248,15 @@ def train(
         score = float(np.mean([m["success_rate"] for m in metrics.values()])) \
             - 1e-3 * float(np.mean([m["collision_rate"] for m in metrics.values()]))
         is_best = score > best_score
+        snapshot = {"q": agent.q.state_dict(), "preset": p.to_dict(), "world": world, "seed": seed,
+                    "step": step, "episode": episode, "wall_s": wall(), "contract": contract.to_json(),
+                    "eval": json.dumps(metrics)}
         if is_best:
             best_score, best_step = score, step
-            torch.save({"q": agent.q.state_dict(), "preset": p.to_dict(), "world": world, "seed": seed,
-                        "step": step, "episode": episode, "wall_s": wall(), "contract": contract.to_json(),
-                        "eval": json.dumps(metrics)}, best_path)
+            torch.save(snapshot, best_path)
+        if keep_checkpoints:
+            (out / "evals").mkdir(exist_ok=True)
+            torch.save(snapshot, out / "evals" / f"step-{step}.pt")
         for w, m in metrics.items():
             ev_csv.row(step=step, episode=episode, wall_s=wall(), world=w, score=score, best=int(is_best),
                        **{k: ("" if v is None else v) for k, v in m.items()})
