@@ -271,7 +271,7 @@ class DqfdPreset(FastPreset):
     start_clearance_m: float = 0.5
     """Starts the robot can always drive out of (see EVAL_START_CLEARANCE_M)."""
     reward_collision: float = -400.0
-    """Collisions cost twice a goal (measured for the shipped fast run, models/README.md)."""
+    """Collisions cost twice a goal (measured for the first shipped run, fast preset: models/fast-v1/README.md)."""
     eval_worlds: tuple[str, ...] = ("paper", "random")
     """Select the kept checkpoint on both the paper room and unseen arenas."""
     eval_episodes: int = 100

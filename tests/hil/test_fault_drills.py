@@ -77,6 +77,7 @@ def test_fault_drill(drills, kind):
     for r in attempts:  # the fault handling is judged on every attempt
         _check_fault_handling(kind, spec, r)
     r = attempts[-1]
+    print(f"drill {kind}: {len(attempts)} attempt(s)")  # shown with -s / -rP: how often the retry was needed
     where = f"{spec}: {len(attempts)} attempt(s); daemon stderr tail:\n{tail(r.daemon_stderr)}"
     assert _reached_cleanly(r), \
         f"{r.report.get('exit_reason')}, goals {r.goals_reached}, collisions {r.truth.collisions}; {where}"
