@@ -11,7 +11,7 @@ import torch
 from runtime.config import SupervisorSettings
 from runtime.observation import build_observation
 from runtime.revolution import Revolution
-from training.baselines import DWAPolicy, VFHPolicy, decode_observation
+from training.baselines import DWAPolicy, VFHPolicy, decode_observation, make_baseline
 from training.cli import evaluate_command
 from training.dqn import QNetwork
 from training.env import EVAL_ARENA_SEED_BASE, contract_from_preset
@@ -177,8 +177,6 @@ def _dead_end_scan(half_width_m: float, depth_m: float) -> tuple[np.ndarray, np.
 
 
 def test_dwa2_rejects_a_clear_arc_that_ends_in_a_dead_end():
-    from training.baselines import make_baseline
-
     ang, dist = _dead_end_scan(0.4, 0.7)
     obs = build_observation(ang, dist, None, (0, 0, 0), (3.0, 0.0), CONTRACT.observation)
     straight = CONTRACT.actions.omega_rad_s.index(0.0)
@@ -195,7 +193,5 @@ def test_dwa2_rejects_a_clear_arc_that_ends_in_a_dead_end():
 
 
 def test_dwa2_reaches_goals_in_the_paper_room():
-    from training.baselines import make_baseline
-
     m = summarise(evaluate_policy(make_baseline("dwa2", CONTRACT), "paper", get_preset("paper"), 6, 0))
     assert m["success_rate"] >= 0.8

@@ -80,13 +80,15 @@ def train_command(argv: list[str]) -> int:
 
 
 def evaluate_command(argv: list[str]) -> int:
+    from .baselines import BASELINES
+
     ap = argparse.ArgumentParser(
         prog="lidarpilot evaluate",
         description="Evaluate an exported ONNX model (through the runtime's loader) or a classical "
                     "controller on seeded one-goal episodes.")
-    ap.add_argument("--model", help="FILE.onnx (required unless --policy dwa/vfh)")
-    ap.add_argument("--policy", default="onnx", choices=["onnx", "dwa", "dwa2", "vfh"],
-                    help="onnx: the model file; dwa / dwa2 / vfh: classical reactive controllers")
+    ap.add_argument("--model", help=f"FILE.onnx (required unless --policy is one of {', '.join(BASELINES)})")
+    ap.add_argument("--policy", default="onnx", choices=["onnx", *BASELINES],
+                    help=f"onnx: the model file; {' / '.join(BASELINES)}: classical reactive controllers")
     ap.add_argument("--world", default="paper", type=_world_arg, help="paper | random | FILE.toml")
     ap.add_argument("--episodes", type=int, default=500)
     ap.add_argument("--seed", type=int, default=0)

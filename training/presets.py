@@ -20,6 +20,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from .baselines import BASELINES
+
 __all__ = ["PaperPreset", "FastPreset", "RobustPreset", "DqfdPreset", "PRESETS", "get_preset", "preset_from_dict"]
 
 
@@ -166,8 +168,9 @@ class PaperPreset:
                      "eval_episodes", "eval_interval_steps", "checkpoint_interval_steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"preset.{name} must be >= 1, got {getattr(self, name)!r}")
-        if self.demo_policy not in ("", "dwa", "dwa2", "vfh"):
-            raise ValueError(f"preset.demo_policy must be '', 'dwa', 'dwa2' or 'vfh', got {self.demo_policy!r}")
+        if self.demo_policy not in ("", *BASELINES):
+            raise ValueError(f"preset.demo_policy must be '' or one of {', '.join(BASELINES)}, "
+                             f"got {self.demo_policy!r}")
         if not 0.0 <= self.demo_batch_fraction < 1.0:
             raise ValueError(f"preset.demo_batch_fraction must be in [0, 1), got {self.demo_batch_fraction!r}")
         if self.demo_margin < 0 or self.demo_steps < 0 or self.demo_pretrain_updates < 0:
