@@ -26,7 +26,7 @@ $(DEMO_STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(DEMO_STAMP)
-	$(BIN)/python -m sim.demo $(ARGS)
+	$(BIN)/python -m harness.demo $(ARGS)
 
 test: $(STAMP)
 	$(BIN)/ruff check .

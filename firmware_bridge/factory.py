@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from .base import BaseDriver
+from firmware_bridge.base import BaseDriver
 
 PROTOCOLS = ("kobuki",)
 
@@ -30,7 +30,7 @@ def open_base(spec: str, *, start: bool = True, **options: Any) -> BaseDriver:
                             f"(known: {', '.join(PROTOCOLS)})")
     if not device.strip():
         raise BaseSpecError(f"--base {spec!r}: no device after '{protocol}:'")
-    from .kobuki.driver import KobukiDriver
+    from firmware_bridge.kobuki.driver import KobukiDriver
 
     driver = KobukiDriver(device, **options)
     if start:

@@ -3,7 +3,7 @@
 Every other sub-command lives outside the robot's packages and is found through the entry-point group
 "lidarpilot.commands" (emulate, train, evaluate, export, ...); `lidarpilot bench NAME|all` uses the group
 "lidarpilot.benchmarks". Only the entry point asked for is loaded, so `lidarpilot run` and `lidarpilot
---help` never import the simulator or the training stack (tests/test_lean_imports.py checks it). A missing
+--help` never import the simulator or the training stack (tests/test_import_chain.py checks it). A missing
 optional dependency gives one line naming the extra to install, and exit code 2.
 """
 
@@ -16,7 +16,7 @@ import signal
 import sys
 from importlib.metadata import EntryPoint, entry_points
 
-from . import config as config_mod
+from runtime import config as config_mod
 
 __all__ = ["main", "run_command", "prepare_run", "execute_run", "setup_logging"]
 
@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     if name == "run":
         return run_command(rest)
     if name == "replay":
-        from .record import replay_command
+        from runtime.record import replay_command
 
         return replay_command(rest)
     if name == "bench":
@@ -244,7 +244,7 @@ def run_command(argv: list[str]) -> int:
     except ValueError as e:
         return _fail(str(e))
     setup_logging(cfg.log_level)
-    from .policy import Policy, PolicyError
+    from runtime.policy import Policy, PolicyError
 
     try:
         policy = Policy.load(cfg.model, cfg.lidar)
@@ -255,7 +255,7 @@ def run_command(argv: list[str]) -> int:
 
 def execute_run(cfg: config_mod.DaemonConfig, policy) -> int:
     """Run the daemon with a loaded policy until a signal or an exit condition; write the report."""
-    from .daemon import Daemon
+    from runtime.daemon import Daemon
 
     daemon = Daemon(cfg, policy)
 

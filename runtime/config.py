@@ -60,7 +60,7 @@ def _num(lo: float | None = None, hi: float | None = None, *, lo_open: bool = Fa
 
 @dataclass(frozen=True)
 class LidarSettings:
-    """The RPLidar fitted to this robot and how the reader treats its stream (runtime/lidar_reader.py)."""
+    """The RPLidar fitted to this robot and how the reader treats its stream (runtime/lidar/reader.py)."""
 
     device: str = ""
     """Serial device path, e.g. /dev/ttyUSB0 or /dev/rplidar (udev link) or an emulator's pty link."""

@@ -33,14 +33,13 @@ from typing import Any
 import numpy as np
 
 from firmware_bridge.base import BaseDriver, BaseState
-
-from .config import DaemonConfig
-from .lidar_reader import LidarReader
-from .observation import build_observation
-from .policy import NonFiniteOutput, PolicyLike
-from .realtime import GcControl, config_realtime_process
-from .record import FlightRecorder
-from .supervisor import Goals, LidarView, Supervisor, shield_ranking
+from runtime.config import DaemonConfig
+from runtime.lidar.reader import LidarReader
+from runtime.observation import build_observation
+from runtime.policy import NonFiniteOutput, PolicyLike
+from runtime.realtime import GcControl, config_realtime_process
+from runtime.record import FlightRecorder
+from runtime.supervisor import Goals, LidarView, Supervisor, shield_ranking
 
 __all__ = ["Daemon", "StartupError", "process_age_s", "latency_summary", "EXIT_OK", "EXIT_STARTUP", "EXIT_ERROR"]
 

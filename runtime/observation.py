@@ -25,7 +25,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .contract import ObservationSpec
+from runtime.contract import ObservationSpec
 
 __all__ = [
     "bin_revolution",

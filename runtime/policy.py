@@ -20,8 +20,8 @@ from typing import Protocol
 import numpy as np
 import onnxruntime as ort
 
-from .config import LidarSettings
-from .contract import ContractError, PolicyContract
+from runtime.config import LidarSettings
+from runtime.contract import ContractError, PolicyContract
 
 __all__ = ["Policy", "PolicyError", "NonFiniteOutput", "PolicyLike", "check_contract"]
 

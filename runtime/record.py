@@ -30,7 +30,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from .contract import ContractError, PolicyContract
+from runtime.contract import ContractError, PolicyContract
 
 __all__ = ["FlightRecorder", "read_record", "replay", "ReplayResult", "replay_command", "RecordError"]
 
@@ -167,7 +167,7 @@ class ReplayResult:
 
 def replay(record_path: str | Path, policy, *, atol: float = 1e-5, rtol: float = 1e-5) -> ReplayResult:
     """Re-run every recorded observation through `policy` (runtime.policy.Policy or alike)."""
-    from .policy import NonFiniteOutput
+    from runtime.policy import NonFiniteOutput
 
     header, decisions = read_record(record_path)
     try:
@@ -217,7 +217,7 @@ def replay(record_path: str | Path, policy, *, atol: float = 1e-5, rtol: float =
 
 def replay_command(argv: list[str]) -> int:
     """`lidarpilot replay FILE --model M`: exit 0 if every decision is reproduced, 1 if any differs."""
-    from .policy import Policy, PolicyError
+    from runtime.policy import Policy, PolicyError
 
     ap = argparse.ArgumentParser(prog="lidarpilot replay",
                                  description="Re-run a flight record's decisions offline through a model.")

@@ -35,9 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_bridge.base import BaseState
-
-from .config import SupervisorSettings
-from .revolution import Revolution
+from runtime.config import SupervisorSettings
+from runtime.lidar.revolution import Revolution
 
 __all__ = ["Supervisor", "Verdict", "LidarView", "Goals", "corridor_clearance_m", "corridor_is_clear",
            "first_clear", "shield_ranking"]

@@ -50,7 +50,7 @@ class DWAPolicy:
 
     contract: PolicyContract
     robot_radius_m: float = 0.177
-    """Kobuki footprint (sim.robot.RobotParams)."""
+    """Kobuki footprint (sim.body.robot.RobotParams)."""
     safety_margin_m: float = 0.05
     """Arcs closer than radius + this to any lidar point are rejected."""
     horizon_s: float = 1.2

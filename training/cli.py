@@ -25,7 +25,7 @@ def _world_arg(text: str) -> str:
 
 
 def train_command(argv: list[str]) -> int:
-    from .presets import PRESETS, get_preset, parse_override
+    from training.presets import PRESETS, get_preset, parse_override
 
     ap = argparse.ArgumentParser(
         prog="lidarpilot train",
@@ -53,8 +53,8 @@ def train_command(argv: list[str]) -> int:
 
     import signal
 
-    from .plots import plot_training
-    from .train import train
+    from training.plots import plot_training
+    from training.train import train
 
     def _sigterm(signum, frame):  # `kill PID` saves a checkpoint like Ctrl-C
         raise KeyboardInterrupt
@@ -80,7 +80,7 @@ def train_command(argv: list[str]) -> int:
 
 
 def evaluate_command(argv: list[str]) -> int:
-    from .baselines import BASELINES
+    from training.baselines import BASELINES
 
     ap = argparse.ArgumentParser(
         prog="lidarpilot evaluate",
@@ -110,10 +110,9 @@ def evaluate_command(argv: list[str]) -> int:
     from runtime.config import SupervisorSettings
     from runtime.contract import PolicyContract
     from runtime.policy import PolicyError
-
-    from .baselines import make_baseline
-    from .env import contract_from_preset
-    from .evaluate import (
+    from training.baselines import make_baseline
+    from training.env import contract_from_preset
+    from training.evaluate import (
         EVAL_START_CLEARANCE_M,
         evaluate_policy,
         format_summary,
@@ -122,7 +121,7 @@ def evaluate_command(argv: list[str]) -> int:
         summarise,
         write_json,
     )
-    from .presets import PaperPreset, RobustPreset
+    from training.presets import PaperPreset, RobustPreset
 
     base = RobustPreset() if args.randomise else PaperPreset()
     if args.policy == "onnx":
@@ -156,7 +155,7 @@ def evaluate_command(argv: list[str]) -> int:
     print(f"{label}: {format_summary(metrics)}{shield_text}")
     png = args.png or (str(Path(args.json).with_suffix(".png")) if args.json else None)
     if png:
-        from .plots import plot_trajectories
+        from training.plots import plot_trajectories
 
         plot_trajectories(results, png, title=label)
     if args.json:
@@ -179,7 +178,7 @@ def export_command(argv: list[str]) -> int:
                     help="evaluation JSON(s) to record in the file's metadata (repeatable)")
     args = ap.parse_args(argv)
 
-    from .export import export_checkpoint
+    from training.export import export_checkpoint
 
     evals = {}
     for path in args.eval_json:

@@ -16,10 +16,10 @@ collects the same ones again instead of storing them.
 
 from __future__ import annotations
 
-from .baselines import make_baseline
-from .dqn import NStepAccumulator, ReplayBuffer
-from .env import LidarNavEnv, contract_from_preset
-from .presets import PaperPreset
+from training.baselines import make_baseline
+from training.dqn import NStepAccumulator, ReplayBuffer
+from training.env import LidarNavEnv, contract_from_preset
+from training.presets import PaperPreset
 
 __all__ = ["collect_demonstrations", "DEMO_SEED_OFFSET"]
 

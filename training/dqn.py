@@ -11,7 +11,7 @@ with double DQN as an option (argmax by the online net, value by the target net)
 200-step limit) bootstraps; only a collision (or a reached goal in one-goal mode) is terminal.
 
 Seeding: `seed_everything(seed)` plus the seeded `np.random.Generator`s passed in give identical weights
-for the same seed and preset on the same machine (tests/test_dqn.py trains twice and compares).
+for the same seed and preset on the same machine (tests/training/test_dqn.py trains twice and compares).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .presets import PaperPreset
+from training.presets import PaperPreset
 
 __all__ = [
     "QNetwork",

@@ -25,11 +25,10 @@ import numpy as np
 
 from runtime.config import SupervisorSettings
 from runtime.contract import ActionTable, PolicyContract
-from runtime.revolution import Revolution
+from runtime.lidar.revolution import Revolution
 from runtime.supervisor import first_clear, shield_ranking
-
-from .env import EVAL_ARENA_SEED_BASE, LidarNavEnv
-from .presets import PaperPreset
+from training.env import EVAL_ARENA_SEED_BASE, LidarNavEnv
+from training.presets import PaperPreset
 
 __all__ = [
     "ActPolicy",

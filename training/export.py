@@ -23,9 +23,8 @@ import torch
 
 from runtime.contract import PolicyContract
 from runtime.observation import observation_bounds
-
-from .dqn import QNetwork
-from .presets import preset_from_dict
+from training.dqn import QNetwork
+from training.presets import preset_from_dict
 
 __all__ = ["ExportReport", "export_network", "export_checkpoint", "INPUT_NAME", "OUTPUT_NAME", "MAX_ABS_ERROR"]
 

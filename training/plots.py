@@ -135,7 +135,7 @@ def plot_trajectories(results: Sequence[Any], png: str | Path, title: str = "", 
     One panel per distinct world (the first `max_panels`); colour by outcome; start marked by a dot,
     goal by a star with the goal radius.
     """
-    from sim.world import load_world
+    from sim.world.world import load_world
 
     recorded = [r for r in results if getattr(r, "trajectory", None) is not None]
     plt = _plt()

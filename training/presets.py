@@ -20,7 +20,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from .baselines import BASELINES
+from training.baselines import BASELINES
 
 __all__ = ["PaperPreset", "FastPreset", "RobustPreset", "DqfdPreset", "PRESETS", "get_preset", "preset_from_dict"]
 

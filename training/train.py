@@ -27,10 +27,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from .dqn import DQNAgent, NStepAccumulator, ReplayBuffer, linear_schedule, seed_everything
-from .env import TRAIN_EVAL_ARENA_SEED_BASE, contract_from_preset, make_vector_env
-from .evaluate import evaluate_policy, summarise
-from .presets import PaperPreset, preset_from_dict
+from training.dqn import DQNAgent, NStepAccumulator, ReplayBuffer, linear_schedule, seed_everything
+from training.env import TRAIN_EVAL_ARENA_SEED_BASE, contract_from_preset, make_vector_env
+from training.evaluate import evaluate_policy, summarise
+from training.presets import PaperPreset, preset_from_dict
 
 __all__ = ["train", "TrainResult", "TorchGreedyPolicy", "load_checkpoint", "TRAIN_EVAL_SEED"]
 
@@ -181,7 +181,7 @@ def train(
 
     demo_rb, n_demo = None, 0
     if p.demo_policy and p.demo_steps > 0:
-        from .demos import collect_demonstrations
+        from training.demos import collect_demonstrations
 
         t_demo = time.perf_counter()
         demo_rb, demo_summary = collect_demonstrations(p, world, seed)

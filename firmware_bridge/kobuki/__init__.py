@@ -3,7 +3,7 @@
 The codec and kinematics import nothing beyond the standard library; the driver needs pyserial.
 """
 
-from .codec import (
+from firmware_bridge.kobuki.codec import (
     COMMAND_TYPES,
     FEEDBACK_TYPES,
     BaseControl,
@@ -32,7 +32,7 @@ from .codec import (
     UnknownSubPayload,
     encode_frame,
 )
-from .diff_drive import (
+from firmware_bridge.kobuki.diff_drive import (
     TICKS_PER_M,
     WHEELBASE_M,
     base_control_to_velocity,
@@ -80,7 +80,7 @@ __all__ = [
 def __getattr__(name: str):
     # the driver pulls in pyserial: load it only when asked for
     if name == "KobukiDriver":
-        from .driver import KobukiDriver
+        from firmware_bridge.kobuki.driver import KobukiDriver
 
         return KobukiDriver
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 
-from .codec import INT16_MAX, INT16_MIN, BaseControl
+from firmware_bridge.kobuki.codec import INT16_MAX, INT16_MIN, BaseControl
 
 WHEELBASE_M = 0.230
 """Wheel-to-wheel distance (kobuki_core's `bias`)."""

@@ -34,9 +34,8 @@ from typing import Any
 
 import serial
 
-from ..base import BaseDriver, BaseState
-from ..odometry import HEADING_SOURCES, WheelOdometry, u16_delta
-from .codec import (
+from firmware_bridge.base import BaseDriver, BaseState
+from firmware_bridge.kobuki.codec import (
     BaseControl,
     BasicSensorData,
     FirmwareVersion,
@@ -48,7 +47,14 @@ from .codec import (
     UniqueDeviceID,
     encode_frame,
 )
-from .diff_drive import TICKS_PER_M, WHEELBASE_M, clamp_velocity, velocity_to_base_control, wheel_speeds
+from firmware_bridge.kobuki.diff_drive import (
+    TICKS_PER_M,
+    WHEELBASE_M,
+    clamp_velocity,
+    velocity_to_base_control,
+    wheel_speeds,
+)
+from firmware_bridge.odometry import HEADING_SOURCES, WheelOdometry, u16_delta
 
 __all__ = ["KobukiDriver"]
 

@@ -17,7 +17,8 @@ import os
 from pathlib import Path
 
 import pytest
-from hil_config import MODEL
+
+from .hil_config import MODEL
 
 
 def pytest_collection_modifyitems(items):

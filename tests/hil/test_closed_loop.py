@@ -6,10 +6,11 @@ import math
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
-from hil_config import GOAL_RADIUS_M, JOBS, SPEED, tail
 
-from sim.closed_loop import run_closed_loop
-from sim.drills import hil_scenarios
+from harness.closed_loop import run_closed_loop
+from harness.drills import hil_scenarios
+
+from .hil_config import GOAL_RADIUS_M, JOBS, SPEED, tail
 
 SCENARIOS = hil_scenarios(10, seed=1000, world="paper")
 EMULATED_LIMIT_S = 60.0

@@ -1,4 +1,4 @@
-"""Fault drills: every fault the emulators inject, judged from the ground truth (sim/drills.py).
+"""Fault drills: every fault the emulators inject, judged from the ground truth (harness/drills.py).
 
 For each: the robot is commanded to zero within 2 revolution periods of the fault's start, no motion is
 commanded while it holds, the daemon never exits, driving resumes within 3 s of the fault's end, the goal is
@@ -12,10 +12,11 @@ import math
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
-from hil_config import GOAL_RADIUS_M, JOBS, tail
 
-from sim.closed_loop import run_closed_loop
-from sim.drills import DRILLS, check_drill, drill_spec
+from harness.closed_loop import run_closed_loop
+from harness.drills import DRILLS, check_drill, drill_spec
+
+from .hil_config import GOAL_RADIUS_M, JOBS, tail
 
 START_POSE = (-1.4, -1.4, math.pi / 4)
 GOAL_XY = (1.3, 1.3)

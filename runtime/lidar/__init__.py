@@ -1,0 +1,1 @@
+"""The RPLidar on the robot: the revolution type, and the reader that turns the serial stream into revolutions."""

@@ -1,0 +1,132 @@
+"""A differential-drive robot body (TurtleBot 2 / Kobuki size) in a pymunk space.
+
+The body is kinematic: it goes where its (v, omega) takes it, integrated exactly along the arc, with
+acceleration limits like the base's firmware. Before each move is accepted, pymunk checks the robot's
+circle against the world's shapes; an overlapping move is refused and reported as a collision (the robot
+stops against the obstacle instead of being silently pushed out of it).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import pymunk
+
+from sim.world.world import World
+
+__all__ = ["RobotParams", "RobotBody"]
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    radius_m: float = 0.177
+    """TurtleBot 2 (Kobuki) footprint radius."""
+    wheelbase_m: float = 0.230
+    """Kobuki wheel separation (kobuki_core diff_drive.cpp)."""
+    max_accel_m_s2: float = 1.0
+    max_alpha_rad_s2: float = 5.0
+    max_v_m_s: float = 0.7
+    max_omega_rad_s: float = 3.0
+    contact_margin_m: float = 0.005
+    """The bumper reads pressed while an obstacle is within this distance of the body."""
+
+
+def _ramp(current: float, target: float, accel: float, dt: float) -> tuple[float, float]:
+    """(velocity at the end of dt, mean velocity over dt) under an acceleration limit."""
+    dv = target - current
+    if abs(dv) <= accel * dt:
+        t_r = abs(dv) / accel if accel > 0 else 0.0
+        mean = (current * t_r + 0.5 * dv * t_r + target * (dt - t_r)) / dt if dt > 0 else target
+        return target, mean
+    end = current + math.copysign(accel * dt, dv)
+    return end, (current + end) / 2
+
+
+class RobotBody:
+    """The robot in one world. Pose (x_m, y_m, yaw_rad) in the world frame."""
+
+    def __init__(self, world: World, pose: tuple[float, float, float], params: RobotParams | None = None):
+        self.params = params or RobotParams()
+        self.space = pymunk.Space()
+        static = self.space.static_body
+        shapes: list[pymunk.Shape] = []
+        for x0, y0, x1, y1 in world.segments[:4]:
+            shapes.append(pymunk.Segment(static, (x0, y0), (x1, y1), 0.0))
+        for c in world.cylinders:
+            shapes.append(pymunk.Circle(static, c.radius, (c.x, c.y)))
+        for b in world.boxes:
+            shapes.append(pymunk.Poly(static, [tuple(p) for p in b.corners()]))
+        self.space.add(*shapes)
+        self.body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+        self.shape = pymunk.Circle(self.body, self.params.radius_m)
+        self.bumper = pymunk.Circle(self.body, self.params.radius_m + self.params.contact_margin_m)
+        self.bumper.sensor = True
+        self.space.add(self.body, self.shape, self.bumper)
+        self.x, self.y, self.yaw = (float(v) for v in pose)
+        self.v = 0.0
+        self.omega = 0.0
+        self.v_cmd = 0.0
+        self.omega_cmd = 0.0
+        self.in_collision = False
+        self.collisions = 0
+        self.left_travel_m = 0.0
+        self.right_travel_m = 0.0
+        self._place(self.x, self.y, self.yaw)
+        if self._overlaps():
+            raise ValueError(f"start pose ({self.x:.3f}, {self.y:.3f}) overlaps an obstacle in {world.name!r}")
+
+    def set_command(self, v_m_s: float, omega_rad_s: float) -> None:
+        p = self.params
+        v = float(v_m_s) if math.isfinite(v_m_s) else 0.0
+        w = float(omega_rad_s) if math.isfinite(omega_rad_s) else 0.0
+        self.v_cmd = max(-p.max_v_m_s, min(p.max_v_m_s, v))
+        self.omega_cmd = max(-p.max_omega_rad_s, min(p.max_omega_rad_s, w))
+
+    def _place(self, x: float, y: float, yaw: float) -> None:
+        self.body.position = (x, y)
+        self.body.angle = yaw
+        self.space.reindex_shapes_for_body(self.body)
+
+    def _overlaps(self, shape: pymunk.Shape | None = None) -> bool:
+        return any(
+            q.shape is not None and q.shape.body is not self.body
+            and q.contact_point_set.points and q.contact_point_set.points[0].distance < 0
+            for q in self.space.shape_query(shape or self.shape)
+        )
+
+    def _set_contact(self, touching: bool) -> None:
+        if touching and not self.in_collision:
+            self.collisions += 1
+        self.in_collision = touching
+
+    def step(self, dt_s: float) -> bool:
+        """Advance dt; returns True when this step collided (the move was refused).
+
+        `in_collision` (the bumper) stays True while an obstacle is within contact_margin_m; `collisions`
+        counts contacts, not steps.
+        """
+        p = self.params
+        self.v, v = _ramp(self.v, self.v_cmd, p.max_accel_m_s2, dt_s)
+        self.omega, w = _ramp(self.omega, self.omega_cmd, p.max_alpha_rad_s2, dt_s)
+        if abs(w) < 1e-9:
+            nx = self.x + v * dt_s * math.cos(self.yaw)
+            ny = self.y + v * dt_s * math.sin(self.yaw)
+        else:
+            r = v / w
+            nx = self.x + r * (math.sin(self.yaw + w * dt_s) - math.sin(self.yaw))
+            ny = self.y - r * (math.cos(self.yaw + w * dt_s) - math.cos(self.yaw))
+        nyaw = math.atan2(math.sin(self.yaw + w * dt_s), math.cos(self.yaw + w * dt_s))
+        self._place(nx, ny, nyaw)
+        if self._overlaps():
+            self._place(self.x, self.y, self.yaw)
+            self._set_contact(True)
+            self.v = 0.0
+            self.omega = 0.0
+            return True
+        self._set_contact(self._overlaps(self.bumper))
+        half = p.wheelbase_m / 2
+        self.left_travel_m += (v - w * half) * dt_s
+        self.right_travel_m += (v + w * half) * dt_s
+        self.x, self.y, self.yaw = nx, ny, nyaw
+        return False

@@ -1,0 +1,149 @@
+"""`Simulation`: one world, one robot body and one lidar on a shared clock.
+
+The training env, the device emulators and the demo all drive the robot through this class, so the lidar
+sees exactly the motion the base was commanded to make. Every lidar sample is taken at its own time, at
+the robot pose interpolated between physics steps.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from runtime.lidar.revolution import Revolution
+from sim.body.robot import RobotBody, RobotParams
+from sim.lidar.model import LidarModel, LidarOptions, LidarSamples, get_preset
+from sim.world.world import World
+
+__all__ = ["Simulation"]
+
+
+class Simulation:
+    """World + robot + lidar, advanced together. Time in seconds from 0 (emulated time)."""
+
+    def __init__(
+        self,
+        world: World,
+        start_pose: Sequence[float] = (0.0, 0.0, 0.0),
+        *,
+        lidar_model: str = "A1M8",
+        lidar_mount_yaw_deg: float = 0.0,
+        seed: int = 0,
+        lidar_options: LidarOptions | dict | None = None,
+        robot_params: RobotParams | None = None,
+        physics_dt_s: float = 0.01,
+    ):
+        self.world = world
+        self.physics_dt_s = float(physics_dt_s)
+        self.robot = RobotBody(world, tuple(start_pose), robot_params)
+        if isinstance(lidar_options, dict):
+            lidar_options = LidarOptions(**lidar_options)
+        self.lidar = LidarModel(
+            world,
+            get_preset(lidar_model),
+            mount_yaw_deg=lidar_mount_yaw_deg,
+            options=lidar_options or LidarOptions(),
+            seed=seed,
+        )
+        self.t_s = 0.0
+        self.lidar_motor_on = True
+        # pose history of the current advance() call, for per-sample interpolation
+        self._hist_t = [0.0]
+        self._hist_pose = [self.pose]
+        self._rev_buf: list[LidarSamples] = []
+        self._rev_started = False
+
+    # -- state --------------------------------------------------------------------------------------
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        r = self.robot
+        return r.x, r.y, r.yaw
+
+    @property
+    def velocity(self) -> tuple[float, float]:
+        return self.robot.v, self.robot.omega
+
+    @property
+    def command(self) -> tuple[float, float]:
+        return self.robot.v_cmd, self.robot.omega_cmd
+
+    @property
+    def wheel_travel_m(self) -> tuple[float, float]:
+        return self.robot.left_travel_m, self.robot.right_travel_m
+
+    @property
+    def in_collision(self) -> bool:
+        return self.robot.in_collision
+
+    @property
+    def collisions(self) -> int:
+        return self.robot.collisions
+
+    def set_command(self, v_m_s: float, omega_rad_s: float) -> None:
+        self.robot.set_command(v_m_s, omega_rad_s)
+
+    # -- time ---------------------------------------------------------------------------------------
+    def advance(self, dt_s: float) -> LidarSamples:
+        """Step physics by dt; return the lidar samples emitted in (t, t + dt] (none while the motor is off)."""
+        t_end = self.t_s + dt_s
+        hist_t = [self.t_s]
+        hist = [self.pose]
+        while self.t_s < t_end - 1e-12:
+            h = min(self.physics_dt_s, t_end - self.t_s)
+            self.robot.step(h)
+            self.t_s += h
+            hist_t.append(self.t_s)
+            hist.append(self.pose)
+        self.t_s = t_end
+        if not self.lidar_motor_on:
+            self.lidar.skip_until(t_end)
+            return LidarSamples.empty()
+        ht = np.asarray(hist_t)
+        hp = np.asarray(hist)
+        yaw_unwrapped = hp[:, 2] if np.ptp(hp[:, 2]) < math.pi else np.unwrap(hp[:, 2])
+
+        def pose_fn(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            if ht.shape[0] == 1:
+                return (np.full_like(t, hp[0, 0]), np.full_like(t, hp[0, 1]), np.full_like(t, hp[0, 2]))
+            return np.interp(t, ht, hp[:, 0]), np.interp(t, ht, hp[:, 1]), np.interp(t, ht, yaw_unwrapped)
+
+        return self.lidar.generate(t_end, pose_fn)
+
+    def next_revolution(self) -> Revolution:
+        """Advance until the current revolution is complete (the next start flag arrives) and return it.
+
+        The first, partial revolution after construction is dropped, as the robot's reader does. The
+        command in force keeps driving the robot while the revolution is measured.
+        """
+        while True:
+            t_flag = self.lidar.time_of_next_scan_start_s()
+            block = self.advance(max(t_flag - self.t_s, 0.0))
+            flags = np.flatnonzero(block.new_scan)
+            if flags.size == 0:
+                self._rev_buf.append(block)
+                continue
+            k = int(flags[0])
+            head = LidarSamples(*(getattr(block, f)[:k] for f in _FIELDS))
+            tail = LidarSamples(*(getattr(block, f)[k:] for f in _FIELDS))
+            self._rev_buf.append(head)
+            rev = LidarSamples.concat(self._rev_buf)
+            self._rev_buf = [tail]
+            complete = self._rev_started
+            self._rev_started = True
+            if complete:
+                return Revolution(
+                    angle_deg=rev.angle_deg,
+                    distance_mm=rev.distance_mm,
+                    quality=rev.quality,
+                    t_s=rev.t_s,
+                    t_complete_s=float(block.t_s[k]),
+                )
+
+    def distance_to(self, xy: Sequence[float]) -> float:
+        x, y, _ = self.pose
+        return math.hypot(xy[0] - x, xy[1] - y)
+
+
+_FIELDS = ("t_s", "new_scan", "quality", "angle_deg", "distance_mm")

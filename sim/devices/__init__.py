@@ -1,0 +1,1 @@
+"""Byte-exact device emulators on ptys: the RPLidar and the Kobuki, their faults, and `lidarpilot emulate`."""

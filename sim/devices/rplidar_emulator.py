@@ -1,0 +1,414 @@
+"""An RPLidar on a pty: the device the real `rplidar` driver talks to in HIL tests and the demo.
+
+`RPLidarEmulator` owns a pseudo-terminal and a stable symlink to it (the path a client opens, like
+/dev/rplidar). It is driven by one loop (sim/devices/emulate.py) that advances a `Simulation` and hands each block of
+lidar samples to `service(t_s, samples)`; the emulator answers requests, streams normal-mode samples while a
+scan runs, paces its bytes as the baud rate allows (10 bits per byte) and injects the faults it was given.
+All times are emulated seconds; the loop maps them to wall-clock time (x `--speed`).
+
+Behaviour (../shared/reference/rplidar.md):
+- GET_INFO, GET_HEALTH, GET_SAMPLERATE answer with a descriptor and a body; SCAN and FORCE_SCAN answer with
+  the scan descriptor, then samples flow while the motor runs; STOP answers nothing; RESET answers nothing,
+  then prints the firmware's text banner; SET_MOTOR_PWM 0 stops the motor (no samples), > 0 starts it
+  (samples again after a spin-up). Any request ends a running scan, except SET_MOTOR_PWM: on an A2 that
+  command is served by the accessory (USB adapter) board that drives the motor, not by the scanning core,
+  and the driver relies on it (iter_measures() sends it even while a scan runs). EXPRESS_SCAN is not
+  emulated (no reply).
+- The motor: a real A1 runs its motor while DTR is low, an A2 by PWM. A pty has no DTR (the driver's
+  setDTR raises ENOTTY there), so the emulated motor runs from power-on until a PWM of 0 arrives.
+- Health: status 0 unless a health fault is active. `lidar-health-error` is a protection stop: scanning
+  stops, SCAN is rejected (no reply), and the error stays latched after the window until a RESET.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import os
+import pty
+import struct
+import tempfile
+import tty
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+import rplidar
+
+from sim.devices import rplidar_protocol as p
+from sim.devices.faults import LIDAR_FAULTS, Fault
+from sim.lidar.model import LidarPreset, LidarSamples
+
+__all__ = ["RPLidarEmulator", "PtyRPLidar", "HEALTH_WARNING_CODE", "HEALTH_ERROR_CODE"]
+
+HEALTH_WARNING_CODE = 0x4001
+"""Error code reported with status Warning (the driver shows it byte-swapped: 0x0140 = 320)."""
+HEALTH_ERROR_CODE = 0x8001
+"""Error code reported with status Error (the driver shows it byte-swapped: 0x0180 = 384)."""
+DEFAULT_PWM = 660
+MOTOR_SPINUP_S = 0.5
+"""After the motor (re)starts, samples flow once the rotation is stable."""
+RESET_BOOT_S = 0.005
+"""After RESET the firmware reboots: requests are ignored, then the banner is printed."""
+GARBAGE_KEEP_RATIO = 115200 / 256000
+"""A device at 256000 baud read at 115200: about this many received bytes per byte sent, all garbled."""
+MAX_QUEUE_S = 1.0
+"""Bytes queued beyond this many seconds of line time are lost (a real UART cannot back up further)."""
+EXPRESS_RATE_HZ = {"A1M8": 4000.0, "A2M8": 8000.0}
+
+
+class RPLidarEmulator:
+    """One emulated RPLidar on a pty, serving one `Simulation`'s lidar.
+
+    link_path: where the stable symlink to the current pty goes (default: a fresh temp dir). `path` is
+    what a client should open: it survives a `lidar-hangup` (the symlink vanishes during the window and
+    then points to a new pty). faults: `Fault`s of lidar kinds (others are ignored). seed: for the fault
+    injection's random bytes (the samples' randomness is the Simulation's). record: keep every sample
+    queued for sending in `sent` (tests compare it with what the driver decodes).
+    """
+
+    def __init__(
+        self,
+        sim,
+        *,
+        link_path: str | os.PathLike | None = None,
+        faults: Iterable[Fault] = (),
+        seed: int = 0,
+        preset: LidarPreset | None = None,
+        record: bool = False,
+    ):
+        self.sim = sim
+        self.preset: LidarPreset = preset or sim.lidar.preset
+        self.faults = [f for f in faults if f.kind in LIDAR_FAULTS]
+        self.rng = np.random.default_rng(seed)
+        self._serial_number = bytes(np.random.default_rng([seed, 0x5EED]).integers(0, 256, 16, dtype=np.uint8))
+        self._own_dir: str | None = None
+        if link_path is None:
+            self._own_dir = tempfile.mkdtemp(prefix="lidarpilot-rplidar-")
+            link_path = os.path.join(self._own_dir, "lidar")
+        self.path = str(Path(link_path).absolute())
+        self._byte_s = 10.0 / self.preset.baudrate
+        self._max_queue = int(MAX_QUEUE_S / self._byte_s)
+        self._master = -1
+        self._slave = -1
+        self.pts_path = ""
+        self._active: set[Fault] = set()
+        self._done: set[Fault] = set()
+        self.record = record
+        self.sent: list[LidarSamples] = []
+        # counters (for tests and the log)
+        self.requests = 0
+        self.lost_bytes = 0  # pty full / hung up / queue overflow
+        self.bytes_sent = 0
+        self._t = 0.0
+        self._power_on(0.0, spinning=True)
+        self._open_pty()
+
+    # -- device state --------------------------------------------------------------------------------
+    def _power_on(self, t_s: float, *, spinning: bool) -> None:
+        self.scanning = False
+        self._scan_start_t = t_s
+        self.motor_pwm = DEFAULT_PWM
+        self._motor_stable_t = t_s if spinning else t_s + MOTOR_SPINUP_S
+        self.protection_stop = False
+        self._out = bytearray()
+        self._line_free_t = t_s
+        self._parser = p.RequestParser()
+        self._boot_until = t_s
+        self._timed: list[tuple[float, bytes]] = []
+
+    @property
+    def motor_running(self) -> bool:
+        return self.motor_pwm > 0
+
+    def _fault(self, kind: str) -> Fault | None:
+        for f in self._active:
+            if f.kind == kind:
+                return f
+        return None
+
+    @property
+    def hung_up(self) -> bool:
+        return self._master < 0
+
+    def health(self) -> tuple[int, int]:
+        """(status, error code) as the device would report them now."""
+        if self.protection_stop or self._fault("lidar-health-error"):
+            return p.HEALTH_ERROR, HEALTH_ERROR_CODE
+        if self._fault("lidar-health-warning"):
+            return p.HEALTH_WARNING, HEALTH_WARNING_CODE
+        return p.HEALTH_GOOD, 0
+
+    # -- pty -----------------------------------------------------------------------------------------
+    def _open_pty(self) -> None:
+        master, slave = pty.openpty()
+        tty.setraw(slave)
+        fl = fcntl.fcntl(master, fcntl.F_GETFL)
+        fcntl.fcntl(master, fcntl.F_SETFL, fl | os.O_NONBLOCK)
+        self._master, self._slave = master, slave  # keep the slave open: no EIO when a client closes
+        self.pts_path = os.ttyname(slave)
+        tmp = f"{self.path}.{os.getpid()}.tmp"
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        os.symlink(self.pts_path, tmp)
+        os.replace(tmp, self.path)  # atomic: a client never sees a half-made link
+
+    def _close_pty(self) -> None:
+        if self._master >= 0:
+            with contextlib.suppress(OSError):
+                if os.readlink(self.path) == self.pts_path:
+                    os.unlink(self.path)
+            os.close(self._master)
+            os.close(self._slave)
+        self._master = self._slave = -1
+
+    def close(self) -> None:
+        """Close the pty and remove the symlink (and the temp dir, if this emulator made it)."""
+        self._close_pty()
+        if self._own_dir is not None:
+            with contextlib.suppress(OSError):
+                os.rmdir(self._own_dir)
+            self._own_dir = None
+
+    def __enter__(self) -> RPLidarEmulator:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- the loop's entry point ----------------------------------------------------------------------
+    def service(self, t_s: float, samples: LidarSamples | None = None) -> list[str]:
+        """Run the device up to emulated time t_s: faults, requests, samples of (previous t, t_s], bytes.
+
+        Returns the events of this step (strings for the --log). Also sets `sim.lidar_motor_on`, so the
+        caller's next `sim.advance` produces samples only while the motor really spins.
+        """
+        events: list[str] = []
+        self._update_faults(t_s, events)
+        if not self.hung_up:
+            self._read_requests(t_s, events)
+            if self._timed:
+                due = [b for (td, b) in self._timed if td <= t_s]
+                if due:
+                    self._timed = [(td, b) for (td, b) in self._timed if td > t_s]
+                    for b in due:
+                        self._queue(b, t_s)
+            if samples is not None and len(samples) and self._streaming(t_s):
+                self._queue_samples(samples)
+            self._transmit(t_s)
+        self.sim.lidar_motor_on = (
+            not self.hung_up and self.motor_running and not self._fault("lidar-silence")
+        )
+        self._t = t_s
+        return events
+
+    def _streaming(self, t_s: float) -> bool:
+        return (
+            self.scanning
+            and not self.protection_stop
+            and self.motor_running
+            and t_s >= self._motor_stable_t
+        )
+
+    # -- faults --------------------------------------------------------------------------------------
+    def _update_faults(self, t_s: float, events: list[str]) -> None:
+        for f in self.faults:
+            if f in self._done:
+                continue
+            if f not in self._active and f.has_started(t_s):
+                self._active.add(f)
+                events.append(f"fault start: {f}")
+                self._fault_started(f, t_s, events)
+            if f in self._active and f.has_ended(t_s):
+                self._active.discard(f)
+                self._done.add(f)
+                events.append(f"fault end: {f}")
+                self._fault_ended(f, t_s, events)
+
+    def _fault_started(self, f: Fault, t_s: float, events: list[str]) -> None:
+        if f.kind == "lidar-hangup":
+            self._close_pty()
+            self.scanning = False
+            self._out.clear()
+            events.append(f"lidar: hangup ({self.path} removed)")
+        elif f.kind == "lidar-health-error":
+            if not self.protection_stop:
+                self.protection_stop = True
+                if self.scanning:
+                    self.scanning = False
+                    self._out.clear()
+                events.append("lidar: protection stop")
+        elif f.kind == "lidar-stale-start" and not self.hung_up and not self.scanning:
+            # Left scanning by an earlier session: samples flow with no descriptor.
+            self.scanning = True
+            self._scan_start_t = t_s
+        elif f.kind == "lidar-silence" and self.motor_running:
+            # A stalled motor must spin up again when the stall ends.
+            self._motor_stable_t = max(self._motor_stable_t, f.end_s + MOTOR_SPINUP_S)
+
+    def _fault_ended(self, f: Fault, t_s: float, events: list[str]) -> None:
+        if f.kind == "lidar-hangup":
+            self._power_on(t_s, spinning=False)
+            self._open_pty()
+            events.append(f"lidar: reappeared at {self.path} -> {self.pts_path}")
+
+    # -- requests ------------------------------------------------------------------------------------
+    def _read_requests(self, t_s: float, events: list[str]) -> None:
+        data = b""
+        while True:
+            try:
+                chunk = os.read(self._master, 4096)
+            except BlockingIOError:
+                break
+            except OSError as e:
+                if e.errno == errno.EIO:
+                    break
+                raise
+            if not chunk:
+                break
+            data += chunk
+        if not data:
+            return
+        if t_s < self._boot_until:
+            return  # rebooting after RESET: deaf
+        for req in self._parser.feed(data):
+            self.requests += 1
+            events.append(f"lidar: {req}")
+            self._handle(req, t_s, events)
+            if t_s < self._boot_until:
+                break  # RESET: the rest of this input is lost
+
+    def _handle(self, req: p.Request, t_s: float, events: list[str]) -> None:
+        cmd = req.cmd
+        if self.scanning and cmd != p.SET_MOTOR_PWM:  # any request to the core ends a running scan
+            self.scanning = False
+            self._out.clear()
+        # The request arrived some time after the previous step: the reply may start from then.
+        tq = min(self._t, t_s)
+        if cmd == p.STOP:
+            return
+        if cmd == p.RESET:
+            spinning = self.motor_running and t_s >= self._motor_stable_t
+            self._power_on(t_s, spinning=spinning)
+            self.protection_stop = bool(self._fault("lidar-health-error"))
+            self._boot_until = t_s + RESET_BOOT_S
+            pr = self.preset
+            self._timed.append((self._boot_until, p.banner(pr.firmware, pr.hardware, pr.model_id)))
+        elif cmd in (p.SCAN, p.FORCE_SCAN):
+            if self.protection_stop:
+                events.append("lidar: scan rejected (protection stop)")
+                return
+            self._queue(p.SCAN_DESCRIPTOR, tq)
+            self.scanning = True
+            self._scan_start_t = t_s
+        elif cmd == p.GET_INFO:
+            pr = self.preset
+            self._queue(p.INFO_DESCRIPTOR + p.info_body(pr.model_id, pr.firmware, pr.hardware,
+                                                        self._serial_number), tq)
+        elif cmd == p.GET_HEALTH:
+            self._queue(p.HEALTH_DESCRIPTOR + p.health_body(*self.health()), tq)
+        elif cmd == p.GET_SAMPLERATE:
+            sr = self.preset.sample_rate_hz
+            ex = EXPRESS_RATE_HZ.get(self.preset.name, 2 * sr)
+            self._queue(p.SAMPLERATE_DESCRIPTOR + p.samplerate_body(round(1e6 / sr), round(1e6 / ex)), tq)
+        elif cmd == p.SET_MOTOR_PWM:
+            if len(req.payload) != 2:
+                return
+            pwm = min(struct.unpack("<H", req.payload)[0], p.MAX_PWM)
+            if pwm > 0 and not self.motor_running:
+                self._motor_stable_t = t_s + MOTOR_SPINUP_S
+            self.motor_pwm = pwm
+        elif cmd == p.EXPRESS_SCAN:
+            events.append("lidar: EXPRESS_SCAN is not emulated (no reply)")
+        # anything else: ignored, as the firmware does
+
+    # -- output --------------------------------------------------------------------------------------
+    def _queue(self, data: bytes, t_first_s: float) -> None:
+        if not self._out:
+            self._line_free_t = max(self._line_free_t, t_first_s)
+        self._out += data
+        over = len(self._out) - self._max_queue
+        if over > 0:
+            del self._out[:over]
+            self.lost_bytes += over
+
+    def _queue_samples(self, s: LidarSamples) -> None:
+        keep = s.t_s > self._scan_start_t
+        if not keep.all():
+            s = LidarSamples(s.t_s[keep], s.new_scan[keep], s.quality[keep], s.angle_deg[keep],
+                             s.distance_mm[keep])
+            if not len(s):
+                return
+        if self.record:
+            self.sent.append(s)
+        self._queue(p.encode_samples(s.new_scan, s.quality, s.angle_deg, s.distance_mm), float(s.t_s[0]))
+
+    def _transmit(self, t_s: float) -> None:
+        if not self._out:
+            self._line_free_t = max(self._line_free_t, t_s)
+            return
+        n = int((t_s - self._line_free_t) / self._byte_s + 1e-9)
+        if n <= 0:
+            return
+        n = min(n, len(self._out))
+        data = bytes(self._out[:n])
+        del self._out[:n]
+        self._line_free_t += n * self._byte_s
+        data = self._apply_byte_faults(data)
+        if not data:
+            return
+        try:
+            written = os.write(self._master, data)
+        except BlockingIOError:
+            written = 0
+        except OSError as e:
+            if e.errno != errno.EIO:
+                raise
+            written = 0
+        self.bytes_sent += written
+        self.lost_bytes += len(data) - written
+
+    def _apply_byte_faults(self, data: bytes) -> bytes:
+        if not self._active:
+            return data
+        if self._fault("lidar-silence"):
+            return b""
+        if self._fault("lidar-garbage"):
+            n = int(self.rng.binomial(len(data), GARBAGE_KEEP_RATIO))
+            return bytes(self.rng.integers(0, 256, n, dtype=np.uint8))
+        arr = np.frombuffer(data, dtype=np.uint8)
+        corrupt = self._fault("lidar-corrupt")
+        if corrupt is not None and corrupt.param:
+            hit = self.rng.random(arr.shape[0]) < corrupt.param
+            if hit.any():
+                arr = arr.copy()
+                bits = self.rng.integers(0, 8, int(hit.sum()))
+                arr[hit] ^= (1 << bits).astype(np.uint8)
+        drop = self._fault("lidar-drop")
+        if drop is not None and drop.param:
+            arr = arr[self.rng.random(arr.shape[0]) >= drop.param]
+        return arr.tobytes()
+
+
+class PtyRPLidar(rplidar.RPLidar):
+    """The stock rplidar 0.9.5 driver, except that setting DTR on a pty (ENOTTY/EINVAL, rplidar.md hazard
+    12) is tolerated, as the runtime must. Every byte on the wire is still the driver's own. For tests,
+    benchmarks and demos against this emulator; the robot's reader is runtime/lidar/reader.py."""
+
+    def start_motor(self) -> None:
+        try:
+            super().start_motor()
+        except OSError as e:
+            if e.errno not in (errno.ENOTTY, errno.EINVAL):
+                raise
+            self._set_pwm(self._motor_speed)  # what the driver would have sent after DTR
+            self.motor_running = True
+
+    def stop_motor(self) -> None:
+        try:
+            super().stop_motor()  # PWM 0 goes out before the DTR change fails
+        except OSError as e:
+            if e.errno not in (errno.ENOTTY, errno.EINVAL):
+                raise
+            self.motor_running = False

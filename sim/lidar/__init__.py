@@ -1,0 +1,1 @@
+"""The driver-faithful RPLidar model (`model`) and the recorded statistics it is held to (`stats`)."""

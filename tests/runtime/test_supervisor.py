@@ -1,0 +1,189 @@
+"""runtime.supervisor: every stop rule, the limits, and the rule that data from before a fault never drives."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from firmware_bridge.base import BaseState
+from runtime.config import SupervisorSettings
+from runtime.lidar.revolution import Revolution
+from runtime.supervisor import Goals, LidarView, Supervisor, corridor_clearance_m
+
+OK_BASE = BaseState(alive=True)
+PERIOD = 0.125
+
+
+def revolution(points_robot=(), *, t=10.0, mount_yaw_deg=0.0, n=250) -> Revolution:
+    """A revolution with zeros on an even grid plus valid returns at robot-frame (x, y) points."""
+    grid = np.arange(n) * (360.0 / n)
+    angle = list(grid)
+    dist = [0.0] * n
+    for x, y in points_robot:
+        theta = math.degrees(math.atan2(y, x))
+        angle.append((mount_yaw_deg - theta) % 360.0)
+        dist.append(math.hypot(x, y) * 1000.0)
+    k = len(angle)
+    return Revolution(np.array(angle), np.array(dist), np.full(k, 15, np.int16), np.full(k, t), t)
+
+
+def view(state="ok", generation=1, period=PERIOD) -> LidarView:
+    return LidarView(state, generation, period)
+
+
+def sup(**kw) -> Supervisor:
+    return Supervisor(SupervisorSettings(**kw))
+
+
+def test_clear_path_drives_with_the_proposed_command():
+    s = sup()
+    v = s.decide(10.01, view(), revolution(), 1, OK_BASE, (0.3, 0.75))
+    assert not v.is_stop and (v.v_m_s, v.omega_rad_s) == (0.3, 0.75)
+    assert s.stop_reason is None
+
+
+@pytest.mark.parametrize("state", ["stale", "resyncing", "reconnecting", "health_error", "starting"])
+def test_reader_fault_stops_with_its_state(state):
+    s = sup()
+    v = s.decide(10.01, view(state), revolution(), 1, OK_BASE, (0.3, 0.0))
+    assert v.is_stop and v.stop_reason == f"lidar_{state}" and (v.v_m_s, v.omega_rad_s) == (0.0, 0.0)
+    assert s.stops_by_reason[f"lidar_{state}"] == 1
+
+
+def test_old_revolution_is_stale_after_two_periods():
+    s = sup()
+    rev = revolution(t=10.0)
+    assert s.hazard(10.0 + 1.9 * PERIOD, view(), rev, 1, OK_BASE) is None
+    assert s.hazard(10.0 + 2.1 * PERIOD, view(), rev, 1, OK_BASE) == "stale_scan"
+    s3 = sup(stale_revolutions=3.0)
+    assert s3.hazard(10.0 + 2.5 * PERIOD, view(), rev, 1, OK_BASE) is None
+
+
+def test_revolution_from_an_earlier_stream_never_drives():
+    s = sup()
+    v = s.decide(10.01, view(generation=2), revolution(), 1, OK_BASE, (0.3, 0.0))
+    assert v.stop_reason == "stale_scan"
+
+
+def test_revolution_from_before_a_base_fault_never_drives_after_it():
+    s = sup()
+    rev = revolution(t=10.0)
+    assert s.hazard(10.02, view(), rev, 1, BaseState(alive=False)) == "base_link_lost"
+    # the link is back at 10.05; the revolution completed at 10.0 is from before the fault cleared
+    assert s.hazard(10.05, view(), rev, 1, OK_BASE) is None
+    v = s.decide(10.06, view(), rev, 1, OK_BASE, (0.3, 0.0))
+    assert v.stop_reason == "stale_scan"
+    v = s.decide(10.13, view(), revolution(t=10.125), 1, OK_BASE, (0.3, 0.0))
+    assert not v.is_stop
+
+
+@pytest.mark.parametrize("base,reason", [
+    (BaseState(alive=False), "base_link_lost"),
+    (BaseState(alive=True, bumper=True), "bumper"),
+    (BaseState(alive=True, cliff=True), "cliff"),
+    (BaseState(alive=True, wheel_drop=True), "wheel_drop"),
+])
+def test_base_reports_stop(base, reason):
+    s = sup()
+    v = s.decide(10.01, view(), revolution(), 1, base, (0.3, 0.0))
+    assert v.stop_reason == reason
+
+
+def test_repeated_overruns_stop_until_a_decision_meets_the_budget():
+    s = sup(latency_budget_ms=50.0, overrun_limit=3)
+    rev = revolution()
+    for _ in range(2):
+        s.record_latency(80.0)
+    assert s.hazard(10.01, view(), rev, 1, OK_BASE) is None  # two are not "repeatedly"
+    s.record_latency(51.0)
+    assert s.decide(10.01, view(), rev, 1, OK_BASE, (0.3, 0.0)).stop_reason == "latency_overrun"
+    assert s.budget_overruns == 3
+    s.record_latency(1.0)
+    assert not s.decide(10.02, view(), rev, 1, OK_BASE, (0.3, 0.0)).is_stop
+
+
+def test_policy_fault_and_goal_reached_stop():
+    s = sup()
+    assert s.decide(10.01, view(), revolution(), 1, OK_BASE, None).stop_reason == "policy_fault"
+    v = s.decide(10.02, view(), revolution(), 1, OK_BASE, (0.3, 0.0), goal_reached=True)
+    assert v.stop_reason == "goal_reached"
+
+
+def test_return_in_the_corridor_ahead_stops():
+    s = sup(stop_distance_m=0.28, robot_radius_m=0.177, side_margin_m=0.02)
+    ahead = revolution([(0.25, 0.05)])
+    assert s.decide(10.01, view(), ahead, 1, OK_BASE, (0.3, 0.0)).stop_reason == "too_close"
+    # the same return beside the path, behind the robot, or farther than the stop distance: no stop
+    for pts in ([(0.25, 0.30)], [(-0.25, 0.0)], [(0.40, 0.0)]):
+        s2 = sup(stop_distance_m=0.28)
+        assert not s2.decide(10.01, view(), revolution(pts), 1, OK_BASE, (0.3, 0.0)).is_stop
+    # backing up toward a return behind: stop; turning in place next to it: no stop
+    s3 = sup(stop_distance_m=0.28)
+    assert s3.decide(10.01, view(), revolution([(-0.25, 0.0)]), 1, OK_BASE, (-0.2, 0.0)).stop_reason == "too_close"
+    s4 = sup(stop_distance_m=0.28)
+    assert not s4.decide(10.01, view(), ahead, 1, OK_BASE, (0.0, 1.0)).is_stop
+
+
+def test_shield_drives_the_best_clear_alternative_and_stops_when_none_is_clear():
+    ahead_left = revolution([(0.22, 0.10)])  # a return ahead, a little to the left (x forward, y left)
+    left, straight, right = (0.3, 1.5), (0.3, 0.0), (0.3, -1.5)
+    s = sup(stop_distance_m=0.28)
+    # the network wants straight on, then left (both sweep the return), then right (clear): right is driven
+    v = s.decide(10.01, view(), ahead_left, 1, OK_BASE, straight, alternatives=[left, right])
+    assert not v.is_stop and v.shielded and v.omega_rad_s < 0 and v.proposed == straight
+    assert s.shield_overrides == 1
+    # no clear alternative: a too_close stop, as without the shield
+    s2 = sup(stop_distance_m=0.28)
+    v2 = s2.decide(10.01, view(), revolution([(0.22, 0.10), (0.22, -0.10), (0.22, 0.0)]), 1, OK_BASE, straight,
+                   alternatives=[left, right])
+    assert v2.stop_reason == "too_close" and s2.shield_overrides == 0
+    # shield off: the first choice alone decides
+    s3 = sup(stop_distance_m=0.28, shield=False)
+    assert s3.decide(10.01, view(), ahead_left, 1, OK_BASE, straight, alternatives=[right]).stop_reason == "too_close"
+
+
+def test_corridor_turns_with_the_command_and_respects_the_mount():
+    rev = revolution([(0.22, 0.12)])  # ahead and to the left
+    straight = corridor_clearance_m(rev, 0.3, 0.0, mount_yaw_deg=0.0, half_width_m=0.2, length_m=0.28)
+    right = corridor_clearance_m(rev, 0.3, -1.5, mount_yaw_deg=0.0, half_width_m=0.2, length_m=0.28)
+    assert straight == pytest.approx(0.22, abs=1e-6)
+    assert math.isinf(right)  # a hard right turn sweeps away from it
+    # a lidar mounted backwards (yaw 180): the same robot-frame point is at a different lidar angle
+    rev180 = revolution([(0.22, 0.0)], mount_yaw_deg=180.0)
+    assert corridor_clearance_m(rev180, 0.3, 0.0, mount_yaw_deg=180.0, half_width_m=0.2, length_m=0.28) == \
+        pytest.approx(0.22, abs=1e-6)
+    assert math.isinf(corridor_clearance_m(rev180, 0.3, 0.0, mount_yaw_deg=0.0, half_width_m=0.2, length_m=0.28))
+
+
+def test_velocity_and_acceleration_limits_clamp_every_command():
+    s = sup(max_v_m_s=0.5, max_omega_rad_s=2.0, max_accel_m_s2=2.0, max_alpha_rad_s2=10.0)
+    rev = revolution()
+    v = s.decide(10.0, view(), rev, 1, OK_BASE, (9.0, -9.0))
+    # first command: from rest over at most 0.25 s -> 0.5 m/s and 2.5 rad/s allowed; the speed limits bite
+    assert (v.v_m_s, v.omega_rad_s) == (0.5, -2.0) and v.clamped
+    v = s.decide(10.1, view(), revolution(t=10.1), 1, OK_BASE, (0.5, 2.0))
+    assert v.omega_rad_s == pytest.approx(-2.0 + 10.0 * 0.1) and v.clamped  # alpha-limited
+    v = s.decide(10.2, view(), revolution(t=10.2), 1, OK_BASE, (-0.5, 0.0))
+    assert v.v_m_s == pytest.approx(0.5 - 2.0 * 0.1)  # accel-limited
+    assert s.clamps == 3
+
+
+def test_stops_are_counted_once_per_episode():
+    s = sup()
+    for t in (10.0, 10.1, 10.2):
+        s.decide(t + 0.01, view("resyncing"), revolution(t=t), 1, OK_BASE, (0.3, 0.0))
+    assert s.stops_by_reason["lidar_resyncing"] == 1
+    s.decide(10.31, view(), revolution(t=10.3), 1, OK_BASE, (0.3, 0.0))
+    s.decide(10.41, view("resyncing"), revolution(t=10.4), 1, OK_BASE, (0.3, 0.0))
+    assert s.stops_by_reason["lidar_resyncing"] == 2
+
+
+def test_goals_in_order():
+    g = Goals([(1.0, 0.0), (1.0, 1.0)], 0.2)
+    assert g.current == (1.0, 0.0) and not g.update((0.5, 0.0, 0.0))
+    assert g.update((0.9, 0.05, 0.0)) and g.current == (1.0, 1.0) and not g.done
+    assert not g.update((0.9, 0.05, 0.0))
+    assert g.update((1.0, 0.9, 1.5)) and g.done and g.reached == 2
+    assert g.current == (1.0, 1.0)
