@@ -30,7 +30,7 @@ __all__ = ["Scenario", "hil_scenarios", "DRILLS", "drill_spec", "DrillCheck", "c
 LOG_PERIOD_S = 0.02
 """The emulator writes a log line at least this often (emulated time)."""
 BASE_WATCHDOG_S = 0.3
-"""The Kobuki stops its wheels by itself after this long without a command (kobuki.md)."""
+"""The Kobuki stops its wheels by itself after this long without a command (docs/kobuki.md)."""
 RESUME_WITHIN_S = 3.0
 ZERO_WITHIN_PERIODS = 2.0
 

@@ -65,7 +65,7 @@ class LidarSettings:
     device: str = ""
     """Serial device path, e.g. /dev/ttyUSB0 or /dev/rplidar (udev link) or an emulator's pty link."""
     baudrate: int = field(default=115200, metadata=_num(1, integer=True))
-    """Set explicitly, never guessed: A1M8/A2M8 115200, A2M12/A3 256000 (rplidar.md)."""
+    """Set explicitly, never guessed: A1M8/A2M8 115200, A2M12/A3 256000 (docs/rplidar.md, "Devices")."""
     model: str = "A1M8"
     """The device model fitted; must equal the model file's contract `lidar_model`."""
     mount_yaw_deg: float = field(default=0.0, metadata=_num(-360.0, 360.0))

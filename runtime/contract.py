@@ -145,7 +145,7 @@ class PolicyContract:
     lidar_model: str = "A1M8"
     """The lidar preset the policy was trained on."""
     goal_radius_m: float = 0.2
-    """Distance at which a goal counts as reached (paper preset, see paper-errata.md)."""
+    """Distance at which a goal counts as reached (paper preset, see docs/paper.md)."""
 
     def to_metadata(self, extra: dict[str, Any] | None = None) -> dict[str, str]:
         """ONNX `metadata_props` entries (string -> string). `extra` adds JSON-encoded keys."""
