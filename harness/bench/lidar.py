@@ -1,6 +1,7 @@
 """`lidarpilot bench lidar`: the lidar model against the recordings, and the caster's speed.
 
-1. The statistics of physical A1 recordings (docs/rplidar.md, "What physical A1 units send") computed on the model's output, beside the recorded figures.
+1. The statistics of physical A1 recordings (docs/rplidar.md, "What physical A1 units send") computed on the
+   model's output, beside the recorded figures.
 2. Lidar-model revolutions/s: one world with the vectorised caster, a batch of worlds in one call, and
    the same rays through pymunk's own segment queries (the baseline), in the same run.
 """
