@@ -321,13 +321,30 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key.strip(), value
 
 
+_TRUE = ("true", "yes", "on", "1")
+_FALSE = ("false", "no", "off", "0")
+
+
+def _as_bool(key: str, value: Any) -> bool:
+    """A bool field's value: a bool, 0 / 1, or true/false, yes/no, on/off (any case, e.g. from --set).
+
+    bool(value) would turn the string 'false' into True, so anything else is an error naming the field."""
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, int) and value in (0, 1):
+        return bool(value)
+    if isinstance(value, str) and value.strip().lower() in _TRUE + _FALSE:
+        return value.strip().lower() in _TRUE
+    raise ValueError(f"preset.{key} must be true or false, got {value!r}")
+
+
 def _coerce(default_obj: PaperPreset, key: str, value: Any) -> Any:
-    """Convert lists to tuples and ints to floats where the field's default says so."""
+    """Convert lists to tuples, ints to floats and true/false text to bools where the field's default says so."""
     default = getattr(default_obj, key)
     if isinstance(default, tuple):
         return tuple(value)
     if isinstance(default, bool):
-        return bool(value)
+        return _as_bool(key, value)
     if isinstance(default, float) and isinstance(value, int):
         return float(value)
     return value

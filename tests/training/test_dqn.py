@@ -290,3 +290,33 @@ def test_dqfd_is_seeded_and_starts_from_the_teacher(tmp_path):
     with torch.no_grad():
         agree = (q(torch.from_numpy(demos.obs[: len(demos)])).argmax(1).numpy() == demos.actions[: len(demos)])
     assert agree.mean() > 0.5  # chance is 0.2
+
+
+@pytest.mark.parametrize("text, value", [("false", False), ("False", False), ("0", False), ("no", False),
+                                         ("off", False), ("true", True), ("True", True), ("1", True),
+                                         ("yes", True), ("on", True)])
+def test_set_parses_booleans(text, value):
+    from training.presets import parse_override, preset_from_dict
+
+    bool_fields = [f for f, v in get_preset("paper").to_dict().items() if isinstance(v, bool)]
+    assert "double_dqn" in bool_fields
+    for name in PRESETS:
+        for field in bool_fields:
+            key, raw = parse_override(f"{field}={text}")
+            assert getattr(get_preset(name, **{key: raw}), field) is value, (name, field, text)
+            # --resume --set goes through preset_from_dict
+            d = {**get_preset(name).to_dict(), key: raw}
+            assert getattr(preset_from_dict(d), field) is value, (name, field, text)
+
+
+def test_set_rejects_a_malformed_boolean_naming_the_field(capsys):
+    from training.cli import train_command
+    from training.presets import parse_override
+
+    with pytest.raises(ValueError, match="double_dqn.*maybe"):
+        get_preset("fast", **dict([parse_override("double_dqn=maybe")]))
+    with pytest.raises(ValueError, match="double_dqn"):
+        get_preset("fast", double_dqn=2)
+    with pytest.raises(SystemExit) as e:
+        train_command(["--preset", "fast", "--out", "unused", "--set", "double_dqn=maybe"])
+    assert e.value.code == 2 and "double_dqn" in capsys.readouterr().err
