@@ -154,17 +154,22 @@ def evaluate_command(argv: list[str]) -> int:
         shield_text = f"  shield overrides {shield_info['shield_overrides']} stops {shield_info['shield_stops']}"
     print(f"{label}: {format_summary(metrics)}{shield_text}")
     png = args.png or (str(Path(args.json).with_suffix(".png")) if args.json else None)
-    if png:
-        from training.plots import plot_trajectories
-
-        plot_trajectories(results, png, title=label)
-    if args.json:
+    if args.json:  # the metrics first (write_json creates the directory): a failed plot must not lose them
         write_json(args.json, {
             **metrics, "world": args.world, "seed": args.seed, "policy": args.policy,
             "model": args.model, "randomised": args.randomise, "start_clearance_m": clearance,
             "shield": args.shield, **shield_info, "trajectories_png": png,
             "per_episode": [r.to_dict() for r in results],
         })
+    if png:
+        from training.plots import plot_trajectories
+
+        try:
+            Path(png).parent.mkdir(parents=True, exist_ok=True)
+            plot_trajectories(results, png, title=label)
+        except Exception as e:
+            print(f"lidarpilot evaluate: could not write {png}: {e}", file=sys.stderr)
+            return 1
     return 0
 
 

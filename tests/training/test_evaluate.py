@@ -195,3 +195,23 @@ def test_dwa2_rejects_a_clear_arc_that_ends_in_a_dead_end():
 def test_dwa2_reaches_goals_in_the_paper_room():
     m = summarise(evaluate_policy(make_baseline("dwa2", CONTRACT), "paper", get_preset("paper"), 6, 0))
     assert m["success_rate"] >= 0.8
+
+
+def test_evaluate_json_into_a_missing_directory_keeps_the_json_and_the_png(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "new" / "dir" / "x.json"
+    assert evaluate_command(["--policy", "dwa", "--episodes", "2", "--seed", "3", "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert d["episodes"] == 2 and d["trajectories_png"] == str(out.with_suffix(".png"))
+    assert out.with_suffix(".png").stat().st_size > 1000
+    # the metrics are written before the picture: a plot that fails loses no JSON
+    import training.plots
+
+    def broken(*a, **k):
+        raise RuntimeError("no display")
+
+    monkeypatch.setattr(training.plots, "plot_trajectories", broken)
+    out2 = tmp_path / "other" / "y.json"
+    png = tmp_path / "pngs" / "y.png"
+    assert evaluate_command(["--policy", "dwa", "--episodes", "2", "--json", str(out2), "--png", str(png)]) == 1
+    assert json.loads(out2.read_text())["episodes"] == 2
+    assert "no display" in capsys.readouterr().err
