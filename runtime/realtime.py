@@ -1,7 +1,5 @@
 """Soft real time, made explicit and small (after openpilot's common/realtime.py).
 
-- `Ratekeeper(rate_hz)`: keeps a loop at a rate, reports how late each frame started (`lag_s`) and counts
-  frames that were late by more than a threshold.
 - `config_realtime_process(priority, cpus)`: SCHED_FIFO and CPU affinity where permitted; where not, it
   returns warnings instead of failing (an unprivileged daemon, a container, a laptop).
 - `GcControl`: the collector out of the hot path. 'freeze' moves everything alive after start-up into the
@@ -13,47 +11,10 @@ from __future__ import annotations
 import gc
 import logging
 import os
-import time
 
-__all__ = ["Ratekeeper", "config_realtime_process", "GcControl"]
+__all__ = ["config_realtime_process", "GcControl"]
 
 log = logging.getLogger("lidarpilot.realtime")
-
-
-class Ratekeeper:
-    """Sleep to the next frame of a fixed-rate loop and measure lateness."""
-
-    def __init__(self, rate_hz: float, *, late_threshold_s: float | None = None, clock=time.monotonic):
-        if not rate_hz > 0:
-            raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
-        self.period_s = 1.0 / rate_hz
-        self.late_threshold_s = self.period_s if late_threshold_s is None else late_threshold_s
-        self._clock = clock
-        self._next = clock() + self.period_s
-        self.frame = 0
-        self.lag_s = 0.0
-        self.late_frames = 0
-
-    @property
-    def remaining_s(self) -> float:
-        return self._next - self._clock()
-
-    def keep_time(self) -> bool:
-        """Sleep until the next frame; True if this frame started late (by more than the threshold)."""
-        remaining = self.remaining_s
-        if remaining > 0:
-            time.sleep(remaining)
-        now = self._clock()
-        self.lag_s = now - self._next
-        late = self.lag_s > self.late_threshold_s
-        if late:
-            self.late_frames += 1
-            # do not try to catch up with a burst: restart the schedule from now
-            self._next = now + self.period_s
-        else:
-            self._next += self.period_s
-        self.frame += 1
-        return late
 
 
 def config_realtime_process(priority: int | None = None, cpus: tuple[int, ...] | list[int] = ()) -> list[str]:
