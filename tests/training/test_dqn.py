@@ -50,25 +50,27 @@ def _batch(n=6, terminated=None, discounts=None, seed=0):
     )
 
 
-def test_td_target_is_the_errata_equation():
-    agent = DQNAgent(get_preset("paper"), 183, 5, seed=0)
-    with torch.no_grad():  # make target differ from online
-        for p in agent.target.parameters():
-            p.add_(0.1)
-    b = _batch(terminated=[0, 1, 0, 1, 0, 0], discounts=[0.99, 0.99, 0.99**3, 0.99, 0.99**2, 0.99])
-    y = agent.td_target(b)
-    q_t = agent.target(b.next_obs).max(1).values
-    expect = b.rewards + b.discounts * (1 - b.terminated) * q_t
-    torch.testing.assert_close(y, expect.detach())
-    assert torch.equal(y[b.terminated == 1], b.rewards[b.terminated == 1])  # no bootstrap at a collision
-
-    double = DQNAgent(get_preset("fast"), 183, 5, seed=0)
+def _table_net(columns):
+    """A Q-network that is a lookup table: one-hot state i -> Q-values columns[i]."""
+    net = torch.nn.Linear(len(columns), len(columns[0]), bias=False)
     with torch.no_grad():
-        for p in double.target.parameters():
-            p.add_(0.1)
-    a_star = double.q(b.next_obs).argmax(1, keepdim=True)
-    expect_d = b.rewards + b.discounts * (1 - b.terminated) * double.target(b.next_obs).gather(1, a_star)[:, 0]
-    torch.testing.assert_close(double.td_target(b), expect_d.detach())
+        net.weight.copy_(torch.tensor(columns, dtype=torch.float32).T)
+    return net
+
+
+def test_td_target_on_a_hand_computed_batch():
+    # two next states; Q-values by hand: the target net and the online net disagree on the best action
+    target = _table_net([[1.0, 5.0, 3.0], [2.0, 0.0, 4.0]])
+    online = _table_net([[9.0, 0.0, 0.0], [0.0, 6.0, 0.0]])
+    s0, s1 = [1.0, 0.0], [0.0, 1.0]
+    b = Batch(obs=torch.zeros(3, 2), actions=torch.zeros(3, dtype=torch.int64),
+              rewards=torch.tensor([1.0, -2.0, 0.5]), next_obs=torch.tensor([s0, s1, s0]),
+              terminated=torch.tensor([0.0, 0.0, 1.0]), discounts=torch.tensor([0.9, 0.5, 0.81]))
+    for name, expect in [("paper", [1 + 0.9 * 5, -2 + 0.5 * 4, 0.5]),  # max of the target net
+                         ("fast", [1 + 0.9 * 1, -2 + 0.5 * 0, 0.5])]:  # target net at the online argmax
+        agent = DQNAgent(get_preset(name), 2, 3, seed=0)
+        agent.q, agent.target = online, target
+        torch.testing.assert_close(agent.td_target(b), torch.tensor(expect))  # 3rd: terminal, no bootstrap
 
 
 def test_polyak_update_moves_target_by_tau():
