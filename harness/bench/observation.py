@@ -1,38 +1,35 @@
 """`lidarpilot bench observation`: microseconds per revolution of the observation binning.
 
-`bin_revolution` (numpy, what the daemon and the env run) beside its previous implementation (the plain numpy
-version, `observation._bin_revolution_exact`, which the fast path falls back to) and `bin_revolution_reference`
-(plain Python, the same rule), for revolutions of 360, 720 and 1450 samples. The inputs look like an A1's
-(see ../shared/reference/rplidar-real-data.md): samples on an even encoder grid, about 40% of them zero (in
+`bin_revolution` (numpy, what the daemon and the env run) beside `bin_revolution_reference` (plain Python, the
+same rule, harness/bench/binning_reference.py), for revolutions of 360, 720 and 1450 samples. `--also
+FILE[:NAME]` times another implementation beside them, e.g. a previous one from git:
+`git show REV:runtime/observation.py > /tmp/old.py`, then `--also /tmp/old.py`. The inputs look like an A1's
+(docs/rplidar.md, "What physical A1 units send"): samples on an even encoder grid, about 40% of them zero (in
 runs), valid ones shifted by the triangulation offset -7.9 deg + atan(24 mm / d), angles on 1/64 deg and
-distances on 1/4 mm, quality 15 (valid) or 0/15 (zero). Seeded; the three are checked to agree to the bit on
-every input before they are timed. Target: under 20 us per 360-sample revolution.
+distances on 1/4 mm, quality 15 (valid) or 0/15 (zero). Seeded; every implementation is checked to agree with
+the reference to the bit on every input before anything is timed.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import math
 import platform
 import time
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
+from harness.bench.binning_reference import bin_revolution_reference
 from runtime.contract import ObservationSpec
-from runtime.observation import _bin_revolution_exact, bin_revolution, bin_revolution_reference
+from runtime.observation import bin_revolution
 
 __all__ = ["main", "a1_like_revolution"]
 
 SIZES = (360, 720, 1450)
-TARGET_US_360 = 20.0
-
-
-def _bin_revolution_v0(angle_deg, distance_mm, quality, spec: ObservationSpec) -> np.ndarray:
-    """The previous implementation, which the fast path falls back to and is checked against."""
-    a = np.asarray(angle_deg, dtype=np.float64).ravel()
-    d = np.asarray(distance_mm, dtype=np.float64).ravel()
-    return _bin_revolution_exact(a, d, quality, spec)
 
 
 def a1_like_revolution(n: int, rng: np.random.Generator, zero_share: float = 0.42):
@@ -79,26 +76,39 @@ def _time_per_call(fn, inputs, min_time_s: float) -> float:
     return best
 
 
-def run(sizes=SIZES, *, seed: int = 0, min_time_s: float = 0.5, n_inputs: int = 32) -> list[dict]:
+def _load(arg: str) -> tuple[str, Callable]:
+    """FILE[:NAME] -> (label, the function NAME (default bin_revolution) of the Python file FILE)."""
+    path, _, name = arg.partition(":")
+    mod_spec = importlib.util.spec_from_file_location(f"_bench_also_{abs(hash(arg))}", path)
+    if mod_spec is None or mod_spec.loader is None:
+        raise SystemExit(f"lidarpilot bench observation: cannot load {path!r}")
+    mod = importlib.util.module_from_spec(mod_spec)
+    mod_spec.loader.exec_module(mod)
+    name = name or "bin_revolution"
+    return f"{Path(path).name}:{name}", getattr(mod, name)
+
+
+def run(sizes=SIZES, *, seed: int = 0, min_time_s: float = 0.5, n_inputs: int = 32,
+        also: dict[str, Callable] | None = None) -> list[dict]:
     spec = ObservationSpec()
     rng = np.random.default_rng(seed)
     rows = []
+    impls = {"bin_revolution": bin_revolution, **(also or {})}
     for n in sizes:
         inputs = [a1_like_revolution(n, rng) for _ in range(n_inputs)]
-        for a, d, q in inputs:  # same rule, same bits, before anything is timed
-            fast = bin_revolution(a, d, q, spec)
-            ref = np.asarray(bin_revolution_reference(a.tolist(), d.tolist(), q.tolist(), spec), dtype=np.float32)
-            if not (np.array_equal(fast, ref) and np.array_equal(fast, _bin_revolution_v0(a, d, q, spec))):
-                raise AssertionError(f"bin_revolution, its previous version and the reference disagree on a "
-                                     f"{n}-sample revolution")
         ref_inputs = [(a.tolist(), d.tolist(), q.tolist()) for a, d, q in inputs]
-        t_fast = _time_per_call(lambda a, d, q: bin_revolution(a, d, q, spec), inputs, min_time_s)
-        t_v0 = _time_per_call(lambda a, d, q: _bin_revolution_v0(a, d, q, spec), inputs, min_time_s)
+        for (a, d, q), (la, ld, lq) in zip(inputs, ref_inputs):  # same rule, same bits, before anything is timed
+            ref = np.asarray(bin_revolution_reference(la, ld, lq, spec), dtype=np.float32)
+            for label, fn in impls.items():
+                if not np.array_equal(fn(a, d, q, spec).view(np.uint32), ref.view(np.uint32)):
+                    raise AssertionError(f"{label} and the reference disagree on a {n}-sample revolution")
         t_ref = _time_per_call(lambda a, d, q: bin_revolution_reference(a, d, q, spec), ref_inputs, min_time_s)
+        times = {label: _time_per_call(lambda a, d, q, fn=fn: fn(a, d, q, spec), inputs, min_time_s)
+                 for label, fn in impls.items()}
         zeros = float(np.mean([np.mean(d == 0) for _, d, _ in inputs]))
-        rows.append({"samples": n, "zero_share": round(zeros, 3), "vectorised_us": round(t_fast * 1e6, 2),
-                     "previous_us": round(t_v0 * 1e6, 1), "reference_us": round(t_ref * 1e6, 1),
-                     "speedup": round(t_ref / t_fast, 1), "speedup_vs_previous": round(t_v0 / t_fast, 1)})
+        rows.append({"samples": n, "zero_share": round(zeros, 3), "reference_us": round(t_ref * 1e6, 1),
+                     "us": {label: round(t * 1e6, 2) for label, t in times.items()},
+                     "speedup": round(t_ref / times["bin_revolution"], 1)})
     return rows
 
 
@@ -106,21 +116,20 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="lidarpilot bench observation", description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--min-time", type=float, default=0.5, metavar="S", help="timing per function and size")
+    ap.add_argument("--also", action="append", default=[], metavar="FILE[:NAME]",
+                    help="also time function NAME (default bin_revolution) of the Python file FILE; repeatable")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
-    rows = run(seed=args.seed, min_time_s=args.min_time)
-    r360 = next(r for r in rows if r["samples"] == 360)
-    ok = r360["vectorised_us"] < TARGET_US_360
+    also = dict(_load(x) for x in args.also)
+    rows = run(seed=args.seed, min_time_s=args.min_time, also=also)
     if args.json:
-        print(json.dumps({"rows": rows, "target_us_360": TARGET_US_360, "met": ok,
-                          "machine": platform.processor() or platform.machine()}))
+        print(json.dumps({"rows": rows, "machine": platform.processor() or platform.machine()}))
         return 0
     print("observation binning, us per revolution (best of 5; A1-like input, ~40% zeros, 181 bins)")
-    print(f"{'samples':>8} {'zeros':>6} {'bin_revolution':>15} {'reference':>10} {'speedup':>8} {'previous':>9}"
-          f" {'gain':>6}")
+    extra = "".join(f"  {label}" for label in also)
+    print(f"{'samples':>8} {'zeros':>6} {'bin_revolution':>15} {'reference':>10} {'speedup':>8}{extra}")
     for r in rows:
-        print(f"{r['samples']:>8} {r['zero_share']:>6.0%} {r['vectorised_us']:>12.1f} us {r['reference_us']:>7.0f} us"
-              f" {r['speedup']:>7.0f}x {r['previous_us']:>6.1f} us {r['speedup_vs_previous']:>5.1f}x")
-    verdict = "met" if ok else "NOT met"
-    print(f"target: < {TARGET_US_360:g} us for 360 samples: {verdict} ({r360['vectorised_us']:.1f} us)")
+        cells = "".join(f"  {r['us'][label]:>{len(label) - 3}.1f} us" for label in also)
+        print(f"{r['samples']:>8} {r['zero_share']:>6.0%} {r['us']['bin_revolution']:>12.1f} us"
+              f" {r['reference_us']:>7.0f} us {r['speedup']:>7.0f}x{cells}")
     return 0

@@ -3,23 +3,15 @@
 import dataclasses
 import math
 import warnings
-from unittest import mock
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from harness.bench.binning_reference import bin_revolution_reference
 from runtime.contract import ObservationSpec
-from runtime.observation import (
-    _bin_revolution_exact,
-    _build_plan,
-    bin_revolution,
-    bin_revolution_reference,
-    build_observation,
-    goal_features,
-    observation_bounds,
-)
+from runtime.observation import bin_revolution, build_observation, goal_features, observation_bounds
 
 SPEC = ObservationSpec()
 
@@ -91,9 +83,9 @@ def test_vectorised_equals_reference(samples, rule):
                                atol=1e-6)
 
 
-# --- bit-for-bit: the fast bin_revolution == the plain numpy rule == the plain-Python reference ---------------
-# Policies are trained on this output, so the fast path may not move a single bit: not at a bin boundary, not
-# for NaN/inf/negative/huge values, not for any spec.
+# --- bit-for-bit: bin_revolution == the plain-Python reference (harness/bench/binning_reference.py) -----------
+# Policies are trained on this output, so no change to bin_revolution may move a single bit: not at a bin
+# boundary, not for NaN/inf/negative/huge values, not for any spec.
 
 
 def _ulps(x: float, k: int) -> float:
@@ -107,7 +99,7 @@ def specs(draw):
     n = draw(st.one_of(st.just(181), st.integers(min_value=2, max_value=400)))
     fov = draw(st.one_of(st.sampled_from([180.0, 360.0, 90.0, 270.0, 359.5, 1.0]),
                          st.floats(min_value=0.5, max_value=360.0)))
-    mount = draw(st.one_of(st.sampled_from([0.0, 180.0, -90.0, 90.0, 7.9, -180.0, 540.0]),
+    mount = draw(st.one_of(st.sampled_from([0.0, 180.0, -90.0, 90.0, 7.9, -180.0, 540.0, 1e9 + 0.1, -36000.3]),
                            st.floats(min_value=-720.0, max_value=720.0)))
     lo, hi = draw(st.sampled_from([(0.15, 3.5), (0.0, 12.0), (0.2, 6.0), (0.1, 0.35), (1.0 / 3.0, 2.0 / 3.0)]))
     return ObservationSpec(n_bins=n, fov_deg=fov, mount_yaw_deg=mount, min_range_m=lo, max_range_m=hi,
@@ -154,29 +146,29 @@ def revolutions(draw):
 
 
 def _assert_same_bits(a, d, q, spec):
-    fast = bin_revolution(a, d, q, spec)
-    exact = _bin_revolution_exact(np.asarray(a, float), np.asarray(d, float), q, spec)
+    got = bin_revolution(a, d, q, spec)
     ref = np.asarray(bin_revolution_reference(a, d, q, spec), dtype=np.float32)
-    assert fast.dtype == np.float32 and fast.shape == (spec.n_bins,)
-    np.testing.assert_array_equal(fast.view(np.uint32), exact.view(np.uint32))
-    np.testing.assert_array_equal(fast.view(np.uint32), ref.view(np.uint32))
+    assert got.dtype == np.float32 and got.shape == (spec.n_bins,)
+    np.testing.assert_array_equal(got.view(np.uint32), ref.view(np.uint32))
 
 
 @settings(max_examples=400, deadline=None)
 @given(revolutions())
-def test_fast_path_is_bit_identical_on_adversarial_input(rev):
+def test_bit_identical_to_reference_on_adversarial_input(rev):
     spec, samples, with_quality, wild = rev
     a = [s[0] for s in samples]
     d = [s[1] for s in samples]
     q = [s[2] for s in samples] if with_quality else None
-    # Angles in [0, 360) (all the driver yields) must not need the exact path: the fast one is what is tested.
-    fallback = None if wild or _build_plan(spec) is None else AssertionError("fell back to the exact path")
-    with warnings.catch_warnings(), mock.patch("runtime.observation._bin_revolution_exact",
-                                              side_effect=fallback, wraps=_bin_revolution_exact):
-        warnings.simplefilter("error")  # and it warns about nothing
-        fast = bin_revolution(np.asarray(a, float), np.asarray(d, float), q, spec)
-    assert np.array_equal(fast, bin_revolution(a, d, q, spec))
-    _assert_same_bits(a, d, q, spec)
+    _assert_same_bits(a, d, q, spec)  # lists, as the reference takes them
+    arrays = [np.asarray(a, float), np.asarray(d, float)] + ([np.asarray(q, float)] if with_quality else [None])
+    before = [None if x is None else x.copy() for x in arrays]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # it warns about nothing, whatever the input
+        got = bin_revolution(*arrays, spec)
+    ref = np.asarray(bin_revolution_reference(a, d, q, spec), dtype=np.float32)
+    np.testing.assert_array_equal(got.view(np.uint32), ref.view(np.uint32))  # float64 arrays, as the env passes
+    for x, x0 in zip(arrays, before):  # and it leaves the caller's arrays alone
+        assert x is None or np.array_equal(x, x0, equal_nan=True)
 
 
 @pytest.mark.parametrize("spec", [
@@ -188,29 +180,38 @@ def test_fast_path_is_bit_identical_on_adversarial_input(rev):
     ObservationSpec(n_bins=240, fov_deg=359.0, mount_yaw_deg=180.0, min_range_m=0.0, max_range_m=12.0),
 ])
 def test_every_bin_boundary_is_bit_identical(spec):
-    # The fast path maps angles to bins through boundaries found once per spec; check each one, the angle
-    # before it and the one after, one sample per revolution so that each lands in a bin of its own.
-    plan = _build_plan(spec)
-    assert plan is not None  # these specs take the fast path
-    edges = plan.fast[0]
-    angles = np.unique(np.concatenate([edges, np.nextafter(edges, -1.0), np.nextafter(edges, 400.0)]))
+    # The lidar angle of each bin edge (and of the edges just outside the field of view), a few ulps either
+    # side: where the rule's rounding decides the bin. One sample per revolution, so each lands in a bin alone.
+    w = spec.bin_width_deg
+    edges = [(spec.mount_yaw_deg - (k * w - spec.fov_deg / 2 - w / 2)) % 360.0 for k in range(-1, spec.n_bins + 2)]
+    angles = sorted({_ulps(e, u) for e in edges for u in range(-3, 4)})
     max_spec = dataclasses.replace(spec, empty_bin_rule="max")  # same bins; the reference's fill is O(n^2)
+    nearest_spec = dataclasses.replace(spec, empty_bin_rule="nearest")
     for x in angles:
         _assert_same_bits([x], [1234.5], None, max_spec)
-        exact = _bin_revolution_exact(np.array([x]), np.array([1234.5]), None, spec)
-        np.testing.assert_array_equal(bin_revolution([x], [1234.5], None, spec).view(np.uint32), exact.view(np.uint32))
+        # 'nearest' with one sample: every bin copies it (or reads max range if it is out of view)
+        alone = bin_revolution([x], [1234.5], None, max_spec)
+        np.testing.assert_array_equal(bin_revolution([x], [1234.5], None, nearest_spec),
+                                      np.full(spec.n_bins, alone.min()))
 
 
-@settings(max_examples=60, deadline=None)
-@given(specs())
-def test_fast_path_covers_plausible_specs(spec):
-    assert _build_plan(spec) is not None  # not quietly the exact (slow) path
+@pytest.mark.parametrize("rule", ["nearest", "max"])
+def test_invalid_samples_and_odd_angles_match_the_reference(rule):
+    spec = ObservationSpec(empty_bin_rule=rule, min_quality=10)
+    # the first 8 are invalid: no return, negative, NaN, inf distances, quality 9 and NaN (below min_quality)
+    a = [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 30.0, -20.0, 400.0, math.nan, math.inf, 360.0, -0.0, 8.0]
+    d = [0.0, -0.0, -5.0, math.nan, math.inf, -math.inf, 800.0, 900.0, 1500.0, 700.0, 900.0, 300.0, 300.0, 640.0,
+         2500.0, 1e-320]
+    q = [15, 15, 15, 15, 15, 15, 9, math.nan, 10, 15, 15, 15, 15, 15, 15, 15]
+    _assert_same_bits(a, d, q, spec)
+    _assert_same_bits(a, d, None, spec)
+    nothing = bin_revolution(a[:8], d[:8], q[:8], spec)  # no valid sample at all
+    assert np.all(nothing == 1.0)
+    _assert_same_bits(a[:8], d[:8], q[:8], spec)
 
 
-def test_fast_path_taken_for_the_default_spec_and_exact_path_for_odd_input():
-    assert _build_plan(ObservationSpec()) is not None
+def test_angles_outside_0_360_follow_the_rule():
     spec = ObservationSpec(empty_bin_rule="max")
-    # outside [0, 360) or NaN with a valid distance: the whole revolution goes the exact way, same answer
     for a in ([400.0, 10.0], [-30.0, 10.0], [math.nan, 10.0], [360.0, 10.0], [-0.0, 10.0]):
         _assert_same_bits(a, [1000.0, 2000.0], None, spec)
     b = bin_revolution([400.0], [1000.0], None, spec)  # 400 cw = 40 cw: the robot's right, bin 50
