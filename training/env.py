@@ -28,11 +28,11 @@ import numpy as np
 from gymnasium import spaces
 
 from runtime.contract import ActionTable, ObservationSpec, PolicyContract
+from runtime.lidar.profiles import get_profile as get_lidar_preset
 from runtime.lidar.revolution import Revolution
 from runtime.observation import build_observation, goal_features, observation_bounds
 from sim.body.simulation import Simulation
 from sim.lidar.model import LidarOptions
-from sim.lidar.model import get_preset as get_lidar_preset
 from sim.world.world import World, WorldError, load_world, random_world
 from training.presets import PaperPreset
 

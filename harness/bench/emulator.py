@@ -34,8 +34,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-base", action="store_true", help="emulate the lidar only")
     args = ap.parse_args(argv)
 
+    from runtime.lidar.profiles import get_profile as get_preset
     from sim.devices.rplidar_emulator import PtyRPLidar
-    from sim.lidar.model import get_preset
 
     preset = get_preset(args.lidar_model)
     cmd = [sys.executable, "-m", "sim.devices.cli", "--world", "paper", "--pose", "-1.4,-1.4,0.785", "--seed", "0",

@@ -12,9 +12,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from runtime.lidar.profiles import get_profile
 from runtime.lidar.revolution import Revolution
 from sim.body.robot import RobotBody, RobotParams
-from sim.lidar.model import LidarModel, LidarOptions, LidarSamples, get_preset
+from sim.lidar.model import LidarModel, LidarOptions, LidarSamples
 from sim.world.world import World
 
 __all__ = ["Simulation"]
@@ -42,7 +43,7 @@ class Simulation:
             lidar_options = LidarOptions(**lidar_options)
         self.lidar = LidarModel(
             world,
-            get_preset(lidar_model),
+            get_profile(lidar_model),
             mount_yaw_deg=lidar_mount_yaw_deg,
             options=lidar_options or LidarOptions(),
             seed=seed,

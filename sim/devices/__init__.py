@@ -1,1 +1,2 @@
-"""Byte-exact device emulators on ptys: the RPLidar and the Kobuki, their faults, and `lidarpilot emulate`."""
+"""Byte-exact device emulators on ptys: the RPLidar and the Kobuki, the pty line and the faults they
+share, and `lidarpilot emulate`."""

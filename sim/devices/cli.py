@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--world", required=True, help="'paper', 'random:SEED' or a TOML world file")
     ap.add_argument("--pose", required=True, type=_pose, help="start pose X,Y,YAW (m, m, rad; world frame)")
-    ap.add_argument("--lidar-model", default="A1M8", help="lidar preset (default A1M8)")
+    ap.add_argument("--lidar-model", default="A1M8", help="lidar model, a device profile (default A1M8)")
     ap.add_argument("--lidar-mount-yaw", type=float, default=0.0, metavar="DEG",
                     help="the lidar's forward mark in the robot frame, CCW degrees (default 0)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the simulation and of the faults' bytes")
@@ -115,11 +115,11 @@ def emulate_command(argv: list[str]) -> int:
         return int(e.code or 0)
 
     # Everything that can be wrong with the arguments is checked before any pty exists.
-    from sim.lidar.model import PRESETS
+    from runtime.lidar.profiles import PROFILES
     from sim.world.world import WorldError, load_world
 
-    if args.lidar_model not in PRESETS:
-        return _fail(f"--lidar-model {args.lidar_model!r}: unknown (known: {', '.join(PRESETS)})")
+    if args.lidar_model not in PROFILES:
+        return _fail(f"--lidar-model {args.lidar_model!r}: unknown (known: {', '.join(PROFILES)})")
     try:
         world = load_world(args.world)
     except WorldError as e:

@@ -1,13 +1,17 @@
 """Fault schedules for the device emulators: `KIND[:PARAM]@START+DURATION` (seconds of emulated time).
 
-`lidar-stale-start` needs no window. A fault without `@...` starts at 0 and never ends.
+`lidar-stale-start` needs no window. A fault without `@...` starts at 0 and never ends. `FaultSchedule`
+tracks one device's faults over emulated time; `corrupt_and_drop` is the byte damage both devices share.
 """
 
 from __future__ import annotations
 
 import math
 import re
+from collections.abc import Collection, Iterable, Iterator
 from dataclasses import dataclass
+
+import numpy as np
 
 LIDAR_FAULTS = {
     "lidar-corrupt": "rate",  # each byte flipped with this probability
@@ -97,3 +101,60 @@ def parse_fault(text: str) -> Fault:
         if start < 0 or dur < 0:
             raise FaultSpecError(f"--fault {text!r}: START and DURATION must be >= 0")
     return Fault(kind, param, start, dur)
+
+
+class FaultSchedule:
+    """One device's faults (those of `kinds`) over emulated time: which are active, when each starts and ends.
+
+    Each fault starts once and ends once, in the order given.
+    """
+
+    def __init__(self, faults: Iterable[Fault], kinds: Collection[str]):
+        self.faults = [f for f in faults if f.kind in kinds]
+        self._active: set[Fault] = set()
+        self._done: set[Fault] = set()
+
+    def update(self, t_s: float, events: list[str]) -> Iterator[tuple[Fault, bool]]:
+        """Yield (fault, True) for each fault starting by t_s, (fault, False) for each ending, in order.
+
+        Each start and end is appended to `events` ("fault start: ...", "fault end: ...") before it is
+        yielded; the active set already includes (or no longer includes) the fault when the caller sees it.
+        """
+        for f in self.faults:
+            if f in self._done:
+                continue
+            if f not in self._active and f.has_started(t_s):
+                self._active.add(f)
+                events.append(f"fault start: {f}")
+                yield f, True
+            if f in self._active and f.has_ended(t_s):
+                self._active.discard(f)
+                self._done.add(f)
+                events.append(f"fault end: {f}")
+                yield f, False
+
+    @property
+    def any_active(self) -> bool:
+        return bool(self._active)
+
+    def active(self, kind: str) -> Fault | None:
+        """An active fault of this kind, or None."""
+        for f in self._active:
+            if f.kind == kind:
+                return f
+        return None
+
+
+def corrupt_and_drop(data: bytes, rng: np.random.Generator, corrupt: Fault | None, drop: Fault | None) -> bytes:
+    """Outgoing bytes through a bad line: with `corrupt` active each byte has one random bit flipped with
+    probability corrupt.param, then with `drop` active each byte is lost with probability drop.param."""
+    arr = np.frombuffer(data, dtype=np.uint8)
+    if corrupt is not None and corrupt.param:
+        hit = rng.random(arr.shape[0]) < corrupt.param
+        if hit.any():
+            arr = arr.copy()
+            bits = rng.integers(0, 8, int(hit.sum()))
+            arr[hit] ^= (1 << bits).astype(np.uint8)
+    if drop is not None and drop.param:
+        arr = arr[rng.random(arr.shape[0]) >= drop.param]
+    return arr.tobytes()

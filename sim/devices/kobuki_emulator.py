@@ -1,8 +1,8 @@
 """A Kobuki (TurtleBot 2 base) on a pty: the device `KobukiDriver` talks to in HIL tests and the demo.
 
 `KobukiEmulator` owns a pseudo-terminal and a stable symlink to it (the path a client opens, like
-/dev/kobuki). The emulate loop (sim/devices/emulate.py) advances the shared `Simulation` and calls
-`service(t_s)` every few ms of emulated time; the emulator then
+/dev/kobuki; sim/devices/pty_link.py). The emulate loop (sim/devices/emulate.py) advances the shared
+`Simulation` and calls `service(t_s)` every few ms of emulated time; the emulator then
 
 - reads the host's bytes (non-blocking) and applies each BaseControl with `sim.set_command` (the
   Simulation applies the base's acceleration limits), decoded by the inverse of kobuki_core's mapping;
@@ -26,16 +26,9 @@ line time out of the 20 ms period, so no pacing is emulated). All times are emul
 
 from __future__ import annotations
 
-import contextlib
-import errno
-import fcntl
 import math
 import os
-import pty
-import tempfile
-import tty
 from collections.abc import Iterable
-from pathlib import Path
 
 import numpy as np
 
@@ -67,7 +60,8 @@ from firmware_bridge.kobuki.codec import (
 )
 from firmware_bridge.kobuki.diff_drive import TICKS_PER_M, WHEELBASE_M, base_control_to_velocity
 from firmware_bridge.odometry import wrap_angle
-from sim.devices.faults import BASE_FAULTS, Fault
+from sim.devices.faults import BASE_FAULTS, Fault, FaultSchedule, corrupt_and_drop
+from sim.devices.pty_link import PtyDevice, PtyLink
 
 __all__ = ["KobukiEmulator", "FEEDBACK_HZ", "WATCHDOG_S"]
 
@@ -86,7 +80,7 @@ def _clamp16(x: float) -> int:
     return max(INT16_MIN, min(INT16_MAX, int(round(x))))
 
 
-class KobukiEmulator:
+class KobukiEmulator(PtyDevice):
     """One emulated Kobuki on a pty, driving one `Simulation`'s robot.
 
     link_path: where the stable symlink to the current pty goes (default: a fresh temp dir); `path` is what
@@ -116,7 +110,8 @@ class KobukiEmulator:
         if not 0.0 <= battery_v <= 25.5:
             raise ValueError(f"battery_v must be in [0, 25.5] V, got {battery_v!r}")
         self.sim = sim
-        self.faults = [f for f in faults if f.kind in BASE_FAULTS]
+        self._faults = FaultSchedule(faults, BASE_FAULTS)
+        self.faults = self._faults.faults
         self.rng = np.random.default_rng([seed, 0x0B0C])
         self.wheel_slip = float(wheel_slip)
         self.gyro_drift_rad_s = float(gyro_drift_rad_s)
@@ -130,16 +125,7 @@ class KobukiEmulator:
         self._travel_last = tuple(sim.wheel_travel_m)
         self._yaw0 = sim.pose[2]  # the gyro reads 0 at power-on
         self._udid = tuple(int(v) for v in np.random.default_rng([seed, 0x1D]).integers(0, 2**32, 3))
-        self._own_dir: str | None = None
-        if link_path is None:
-            self._own_dir = tempfile.mkdtemp(prefix="lidarpilot-kobuki-")
-            link_path = os.path.join(self._own_dir, "kobuki")
-        self.path = str(Path(link_path).absolute())
-        self._master = -1
-        self._slave = -1
-        self.pts_path = ""
-        self._active: set[Fault] = set()
-        self._done: set[Fault] = set()
+        self.link = PtyLink(link_path, temp_prefix="lidarpilot-kobuki-", default_name="kobuki")
         self._parser = FrameParser(COMMAND_TYPES)
         self._period_s = 1.0 / FEEDBACK_HZ
         self._next_frame_t = float(sim.t_s)
@@ -156,8 +142,6 @@ class KobukiEmulator:
         """Every event so far (service() returns each step's)."""
         # counters (for tests, benchmarks and the log)
         self.frames_sent = 0
-        self.bytes_sent = 0
-        self.lost_bytes = 0
         self.commands_received = 0
         self.commands_ignored = 0
         self.watchdog_stops = 0
@@ -165,45 +149,8 @@ class KobukiEmulator:
 
     # -- pty -----------------------------------------------------------------------------------------
     def _open_pty(self) -> None:
-        master, slave = pty.openpty()
-        tty.setraw(slave)
-        fl = fcntl.fcntl(master, fcntl.F_GETFL)
-        fcntl.fcntl(master, fcntl.F_SETFL, fl | os.O_NONBLOCK)
-        self._master, self._slave = master, slave  # keep the slave open: no EIO while no client is there
-        self.pts_path = os.ttyname(slave)
-        tmp = f"{self.path}.{os.getpid()}.tmp"
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        os.symlink(self.pts_path, tmp)
-        os.replace(tmp, self.path)  # atomic: a client never sees a half-made link
-        self._parser.reset()
-
-    def _close_pty(self) -> None:
-        if self._master >= 0:
-            with contextlib.suppress(OSError):
-                if os.readlink(self.path) == self.pts_path:
-                    os.unlink(self.path)
-            os.close(self._master)
-            os.close(self._slave)
-        self._master = self._slave = -1
-
-    @property
-    def hung_up(self) -> bool:
-        return self._master < 0
-
-    def close(self) -> None:
-        """Close the pty and remove the symlink (and the temp dir, if this emulator made it)."""
-        self._close_pty()
-        if self._own_dir is not None:
-            with contextlib.suppress(OSError):
-                os.rmdir(self._own_dir)
-            self._own_dir = None
-
-    def __enter__(self) -> KobukiEmulator:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+        self.link.open()
+        self._parser.reset()  # a new line: no half frame from the old one
 
     # -- state -----------------------------------------------------------------------------------------
     @property
@@ -216,12 +163,6 @@ class KobukiEmulator:
 
     def gyro_angle_rad(self, t_s: float) -> float:
         return wrap_angle(self.sim.pose[2] - self._yaw0 + self.gyro_drift_rad_s * t_s)
-
-    def _fault(self, kind: str) -> Fault | None:
-        for f in self._active:
-            if f.kind == kind:
-                return f
-        return None
 
     # -- the loop's entry point ----------------------------------------------------------------------
     def service(self, t_s: float) -> list[str]:
@@ -247,49 +188,30 @@ class KobukiEmulator:
                 t_frame = t_s
             self._next_frame_t = t_frame + self._period_s
             frame = self._feedback_frame(t_frame)
-            if not self.hung_up and not self._fault("base-silence"):
+            if not self.hung_up and not self._faults.active("base-silence"):
                 self._send(frame)
         self.events.extend(events)
         return events
 
     # -- faults --------------------------------------------------------------------------------------
     def _update_faults(self, t_s: float, events: list[str]) -> None:
-        for f in self.faults:
-            if f in self._done:
+        for f, started in self._faults.update(t_s, events):
+            if f.kind != "base-hangup":
                 continue
-            if f not in self._active and f.has_started(t_s):
-                self._active.add(f)
-                events.append(f"fault start: {f}")
-                if f.kind == "base-hangup" and not self.hung_up:
-                    self._close_pty()
-                    events.append(f"base: hangup ({self.path} removed)")
-            if f in self._active and f.has_ended(t_s):
-                self._active.discard(f)
-                self._done.add(f)
-                events.append(f"fault end: {f}")
-                if f.kind == "base-hangup" and self.hung_up and not self._fault("base-hangup"):
-                    self._open_pty()
-                    events.append(f"base: reappeared at {self.path} -> {self.pts_path}")
+            if started and not self.hung_up:
+                self.link.hang_up()
+                events.append(f"base: hangup ({self.path} removed)")
+            elif not started and self.hung_up and not self._faults.active("base-hangup"):
+                self._open_pty()
+                events.append(f"base: reappeared at {self.path} -> {self.pts_path}")
 
     # -- host -> base --------------------------------------------------------------------------------
     def _read_commands(self, t_s: float, events: list[str]) -> None:
-        chunks = []
-        while True:
-            try:
-                chunk = os.read(self._master, 4096)
-            except BlockingIOError:
-                break
-            except OSError as e:
-                if e.errno != errno.EIO:
-                    raise
-                break
-            if not chunk:
-                break
-            chunks.append(chunk)
-        if not chunks:
+        data = self.link.read()
+        if not data:
             return
-        silent = self._fault("base-silence") is not None
-        for frame in self._parser.feed(b"".join(chunks)):
+        silent = self._faults.active("base-silence") is not None
+        for frame in self._parser.feed(data):
             for p in frame.sub_payloads:
                 if silent:
                     # A hung MCU: the bytes arrive (the log's v_cmd shows what the host asked for) but
@@ -409,29 +331,9 @@ class KobukiEmulator:
         self.frames_sent += 1
         if not data:
             return
-        try:
-            written = os.write(self._master, data)
-        except BlockingIOError:
-            written = 0  # nobody reads: the pty is full, as a UART nobody listens to loses bytes
-        except OSError as e:
-            if e.errno != errno.EIO:
-                raise
-            written = 0
-        self.bytes_sent += written
-        self.lost_bytes += len(data) - written
+        self.link.write(data)  # nobody reads: the pty is full, as a UART nobody listens to loses bytes
 
     def _apply_byte_faults(self, data: bytes) -> bytes:
-        if not self._active:
+        if not self._faults.any_active:
             return data
-        arr = np.frombuffer(data, dtype=np.uint8)
-        corrupt = self._fault("base-corrupt")
-        if corrupt is not None and corrupt.param:
-            hit = self.rng.random(arr.shape[0]) < corrupt.param
-            if hit.any():
-                arr = arr.copy()
-                bits = self.rng.integers(0, 8, int(hit.sum()))
-                arr[hit] ^= (1 << bits).astype(np.uint8)
-        drop = self._fault("base-drop")
-        if drop is not None and drop.param:
-            arr = arr[self.rng.random(arr.shape[0]) >= drop.param]
-        return arr.tobytes()
+        return corrupt_and_drop(data, self.rng, self._faults.active("base-corrupt"), self._faults.active("base-drop"))

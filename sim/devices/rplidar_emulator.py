@@ -1,12 +1,13 @@
 """An RPLidar on a pty: the device the real `rplidar` driver talks to in HIL tests and the demo.
 
 `RPLidarEmulator` owns a pseudo-terminal and a stable symlink to it (the path a client opens, like
-/dev/rplidar). It is driven by one loop (sim/devices/emulate.py) that advances a `Simulation` and hands each block of
-lidar samples to `service(t_s, samples)`; the emulator answers requests, streams normal-mode samples while a
-scan runs, paces its bytes as the baud rate allows (10 bits per byte) and injects the faults it was given.
-All times are emulated seconds; the loop maps them to wall-clock time (x `--speed`).
+/dev/rplidar; sim/devices/pty_link.py). It is driven by one loop (sim/devices/emulate.py) that advances a
+`Simulation` and hands each block of lidar samples to `service(t_s, samples)`; the emulator answers
+requests, streams normal-mode samples while a scan runs, paces its bytes as the baud rate allows (10 bits
+per byte) and injects the faults it was given. All times are emulated seconds; the loop maps them to
+wall-clock time (x `--speed`).
 
-Behaviour (../shared/reference/rplidar.md):
+Behaviour (docs/rplidar.md, "Wire protocol"):
 - GET_INFO, GET_HEALTH, GET_SAMPLERATE answer with a descriptor and a body; SCAN and FORCE_SCAN answer with
   the scan descriptor, then samples flow while the motor runs; STOP answers nothing; RESET answers nothing,
   then prints the firmware's text banner; SET_MOTOR_PWM 0 stops the motor (no samples), > 0 starts it
@@ -22,23 +23,19 @@ Behaviour (../shared/reference/rplidar.md):
 
 from __future__ import annotations
 
-import contextlib
 import errno
-import fcntl
 import os
-import pty
 import struct
-import tempfile
-import tty
 from collections.abc import Iterable
-from pathlib import Path
 
 import numpy as np
 import rplidar
 
+from runtime.lidar.profiles import EXPRESS, LidarProfile
 from sim.devices import rplidar_protocol as p
-from sim.devices.faults import LIDAR_FAULTS, Fault
-from sim.lidar.model import LidarPreset, LidarSamples
+from sim.devices.faults import LIDAR_FAULTS, Fault, FaultSchedule, corrupt_and_drop
+from sim.devices.pty_link import PtyDevice, PtyLink
+from sim.lidar.model import LidarSamples
 
 __all__ = ["RPLidarEmulator", "PtyRPLidar", "HEALTH_WARNING_CODE", "HEALTH_ERROR_CODE"]
 
@@ -55,17 +52,17 @@ GARBAGE_KEEP_RATIO = 115200 / 256000
 """A device at 256000 baud read at 115200: about this many received bytes per byte sent, all garbled."""
 MAX_QUEUE_S = 1.0
 """Bytes queued beyond this many seconds of line time are lost (a real UART cannot back up further)."""
-EXPRESS_RATE_HZ = {"A1M8": 4000.0, "A2M8": 8000.0}
 
 
-class RPLidarEmulator:
+class RPLidarEmulator(PtyDevice):
     """One emulated RPLidar on a pty, serving one `Simulation`'s lidar.
 
     link_path: where the stable symlink to the current pty goes (default: a fresh temp dir). `path` is
     what a client should open: it survives a `lidar-hangup` (the symlink vanishes during the window and
     then points to a new pty). faults: `Fault`s of lidar kinds (others are ignored). seed: for the fault
-    injection's random bytes (the samples' randomness is the Simulation's). record: keep every sample
-    queued for sending in `sent` (tests compare it with what the driver decodes).
+    injection's random bytes (the samples' randomness is the Simulation's). profile: the device (default:
+    the Simulation's lidar's). record: keep every sample queued for sending in `sent` (tests compare it
+    with what the driver decodes).
     """
 
     def __init__(
@@ -75,35 +72,26 @@ class RPLidarEmulator:
         link_path: str | os.PathLike | None = None,
         faults: Iterable[Fault] = (),
         seed: int = 0,
-        preset: LidarPreset | None = None,
+        profile: LidarProfile | None = None,
         record: bool = False,
     ):
         self.sim = sim
-        self.preset: LidarPreset = preset or sim.lidar.preset
-        self.faults = [f for f in faults if f.kind in LIDAR_FAULTS]
+        self.profile: LidarProfile = profile or sim.lidar.profile
+        self._faults = FaultSchedule(faults, LIDAR_FAULTS)
+        self.faults = self._faults.faults
         self.rng = np.random.default_rng(seed)
         self._serial_number = bytes(np.random.default_rng([seed, 0x5EED]).integers(0, 256, 16, dtype=np.uint8))
-        self._own_dir: str | None = None
-        if link_path is None:
-            self._own_dir = tempfile.mkdtemp(prefix="lidarpilot-rplidar-")
-            link_path = os.path.join(self._own_dir, "lidar")
-        self.path = str(Path(link_path).absolute())
-        self._byte_s = 10.0 / self.preset.baudrate
+        self.link = PtyLink(link_path, temp_prefix="lidarpilot-rplidar-", default_name="lidar")
+        self._byte_s = 10.0 / self.profile.baudrate
         self._max_queue = int(MAX_QUEUE_S / self._byte_s)
-        self._master = -1
-        self._slave = -1
-        self.pts_path = ""
-        self._active: set[Fault] = set()
-        self._done: set[Fault] = set()
         self.record = record
         self.sent: list[LidarSamples] = []
         # counters (for tests and the log)
         self.requests = 0
-        self.lost_bytes = 0  # pty full / hung up / queue overflow
-        self.bytes_sent = 0
+        self._overflow_bytes = 0
         self._t = 0.0
         self._power_on(0.0, spinning=True)
-        self._open_pty()
+        self.link.open()
 
     # -- device state --------------------------------------------------------------------------------
     def _power_on(self, t_s: float, *, spinning: bool) -> None:
@@ -122,60 +110,18 @@ class RPLidarEmulator:
     def motor_running(self) -> bool:
         return self.motor_pwm > 0
 
-    def _fault(self, kind: str) -> Fault | None:
-        for f in self._active:
-            if f.kind == kind:
-                return f
-        return None
-
     @property
-    def hung_up(self) -> bool:
-        return self._master < 0
+    def lost_bytes(self) -> int:
+        """Bytes lost to a full pty or to queue overflow."""
+        return self.link.lost_bytes + self._overflow_bytes
 
     def health(self) -> tuple[int, int]:
         """(status, error code) as the device would report them now."""
-        if self.protection_stop or self._fault("lidar-health-error"):
+        if self.protection_stop or self._faults.active("lidar-health-error"):
             return p.HEALTH_ERROR, HEALTH_ERROR_CODE
-        if self._fault("lidar-health-warning"):
+        if self._faults.active("lidar-health-warning"):
             return p.HEALTH_WARNING, HEALTH_WARNING_CODE
         return p.HEALTH_GOOD, 0
-
-    # -- pty -----------------------------------------------------------------------------------------
-    def _open_pty(self) -> None:
-        master, slave = pty.openpty()
-        tty.setraw(slave)
-        fl = fcntl.fcntl(master, fcntl.F_GETFL)
-        fcntl.fcntl(master, fcntl.F_SETFL, fl | os.O_NONBLOCK)
-        self._master, self._slave = master, slave  # keep the slave open: no EIO when a client closes
-        self.pts_path = os.ttyname(slave)
-        tmp = f"{self.path}.{os.getpid()}.tmp"
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        os.symlink(self.pts_path, tmp)
-        os.replace(tmp, self.path)  # atomic: a client never sees a half-made link
-
-    def _close_pty(self) -> None:
-        if self._master >= 0:
-            with contextlib.suppress(OSError):
-                if os.readlink(self.path) == self.pts_path:
-                    os.unlink(self.path)
-            os.close(self._master)
-            os.close(self._slave)
-        self._master = self._slave = -1
-
-    def close(self) -> None:
-        """Close the pty and remove the symlink (and the temp dir, if this emulator made it)."""
-        self._close_pty()
-        if self._own_dir is not None:
-            with contextlib.suppress(OSError):
-                os.rmdir(self._own_dir)
-            self._own_dir = None
-
-    def __enter__(self) -> RPLidarEmulator:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     # -- the loop's entry point ----------------------------------------------------------------------
     def service(self, t_s: float, samples: LidarSamples | None = None) -> list[str]:
@@ -198,7 +144,7 @@ class RPLidarEmulator:
                 self._queue_samples(samples)
             self._transmit(t_s)
         self.sim.lidar_motor_on = (
-            not self.hung_up and self.motor_running and not self._fault("lidar-silence")
+            not self.hung_up and self.motor_running and not self._faults.active("lidar-silence")
         )
         self._t = t_s
         return events
@@ -213,22 +159,15 @@ class RPLidarEmulator:
 
     # -- faults --------------------------------------------------------------------------------------
     def _update_faults(self, t_s: float, events: list[str]) -> None:
-        for f in self.faults:
-            if f in self._done:
-                continue
-            if f not in self._active and f.has_started(t_s):
-                self._active.add(f)
-                events.append(f"fault start: {f}")
+        for f, started in self._faults.update(t_s, events):
+            if started:
                 self._fault_started(f, t_s, events)
-            if f in self._active and f.has_ended(t_s):
-                self._active.discard(f)
-                self._done.add(f)
-                events.append(f"fault end: {f}")
+            else:
                 self._fault_ended(f, t_s, events)
 
     def _fault_started(self, f: Fault, t_s: float, events: list[str]) -> None:
         if f.kind == "lidar-hangup":
-            self._close_pty()
+            self.link.hang_up()
             self.scanning = False
             self._out.clear()
             events.append(f"lidar: hangup ({self.path} removed)")
@@ -250,24 +189,12 @@ class RPLidarEmulator:
     def _fault_ended(self, f: Fault, t_s: float, events: list[str]) -> None:
         if f.kind == "lidar-hangup":
             self._power_on(t_s, spinning=False)
-            self._open_pty()
+            self.link.open()
             events.append(f"lidar: reappeared at {self.path} -> {self.pts_path}")
 
     # -- requests ------------------------------------------------------------------------------------
     def _read_requests(self, t_s: float, events: list[str]) -> None:
-        data = b""
-        while True:
-            try:
-                chunk = os.read(self._master, 4096)
-            except BlockingIOError:
-                break
-            except OSError as e:
-                if e.errno == errno.EIO:
-                    break
-                raise
-            if not chunk:
-                break
-            data += chunk
+        data = self.link.read()
         if not data:
             return
         if t_s < self._boot_until:
@@ -291,9 +218,9 @@ class RPLidarEmulator:
         if cmd == p.RESET:
             spinning = self.motor_running and t_s >= self._motor_stable_t
             self._power_on(t_s, spinning=spinning)
-            self.protection_stop = bool(self._fault("lidar-health-error"))
+            self.protection_stop = bool(self._faults.active("lidar-health-error"))
             self._boot_until = t_s + RESET_BOOT_S
-            pr = self.preset
+            pr = self.profile
             self._timed.append((self._boot_until, p.banner(pr.firmware, pr.hardware, pr.model_id)))
         elif cmd in (p.SCAN, p.FORCE_SCAN):
             if self.protection_stop:
@@ -303,14 +230,15 @@ class RPLidarEmulator:
             self.scanning = True
             self._scan_start_t = t_s
         elif cmd == p.GET_INFO:
-            pr = self.preset
+            pr = self.profile
             self._queue(p.INFO_DESCRIPTOR + p.info_body(pr.model_id, pr.firmware, pr.hardware,
                                                         self._serial_number), tq)
         elif cmd == p.GET_HEALTH:
             self._queue(p.HEALTH_DESCRIPTOR + p.health_body(*self.health()), tq)
         elif cmd == p.GET_SAMPLERATE:
-            sr = self.preset.sample_rate_hz
-            ex = EXPRESS_RATE_HZ.get(self.preset.name, 2 * sr)
+            sr = self.profile.sample_rate_hz
+            express = self.profile.scan_mode(EXPRESS)
+            ex = express.sample_rate_hz if express is not None else 2 * sr
             self._queue(p.SAMPLERATE_DESCRIPTOR + p.samplerate_body(round(1e6 / sr), round(1e6 / ex)), tq)
         elif cmd == p.SET_MOTOR_PWM:
             if len(req.payload) != 2:
@@ -331,7 +259,7 @@ class RPLidarEmulator:
         over = len(self._out) - self._max_queue
         if over > 0:
             del self._out[:over]
-            self.lost_bytes += over
+            self._overflow_bytes += over
 
     def _queue_samples(self, s: LidarSamples) -> None:
         keep = s.t_s > self._scan_start_t
@@ -358,42 +286,22 @@ class RPLidarEmulator:
         data = self._apply_byte_faults(data)
         if not data:
             return
-        try:
-            written = os.write(self._master, data)
-        except BlockingIOError:
-            written = 0
-        except OSError as e:
-            if e.errno != errno.EIO:
-                raise
-            written = 0
-        self.bytes_sent += written
-        self.lost_bytes += len(data) - written
+        self.link.write(data)
 
     def _apply_byte_faults(self, data: bytes) -> bytes:
-        if not self._active:
+        if not self._faults.any_active:
             return data
-        if self._fault("lidar-silence"):
+        if self._faults.active("lidar-silence"):
             return b""
-        if self._fault("lidar-garbage"):
+        if self._faults.active("lidar-garbage"):
             n = int(self.rng.binomial(len(data), GARBAGE_KEEP_RATIO))
             return bytes(self.rng.integers(0, 256, n, dtype=np.uint8))
-        arr = np.frombuffer(data, dtype=np.uint8)
-        corrupt = self._fault("lidar-corrupt")
-        if corrupt is not None and corrupt.param:
-            hit = self.rng.random(arr.shape[0]) < corrupt.param
-            if hit.any():
-                arr = arr.copy()
-                bits = self.rng.integers(0, 8, int(hit.sum()))
-                arr[hit] ^= (1 << bits).astype(np.uint8)
-        drop = self._fault("lidar-drop")
-        if drop is not None and drop.param:
-            arr = arr[self.rng.random(arr.shape[0]) >= drop.param]
-        return arr.tobytes()
+        return corrupt_and_drop(data, self.rng, self._faults.active("lidar-corrupt"), self._faults.active("lidar-drop"))
 
 
 class PtyRPLidar(rplidar.RPLidar):
-    """The stock rplidar 0.9.5 driver, except that setting DTR on a pty (ENOTTY/EINVAL, rplidar.md hazard
-    12) is tolerated, as the runtime must. Every byte on the wire is still the driver's own. For tests,
+    """The stock rplidar 0.9.5 driver, except that setting DTR on a pty (ENOTTY/EINVAL, docs/rplidar.md,
+    hazard 12) is tolerated, as the runtime must. Every byte on the wire is still the driver's own. For tests,
     benchmarks and demos against this emulator; the robot's reader is runtime/lidar/reader.py."""
 
     def start_motor(self) -> None:

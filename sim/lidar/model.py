@@ -1,6 +1,6 @@
 """The driver-faithful RPLidar model: the sample stream a real device produces, not an ideal ray sensor.
 
-What it reproduces (../shared/reference/rplidar-real-data.md, rplidar.md):
+What it reproduces (docs/rplidar.md, "Wire protocol" and "What physical A1 units send"):
 - samples at the device's sample rate, each at its own time and so its own robot pose;
 - an even encoder grid: the encoder angle advances 360 * scan_rate / sample_rate per sample; the scan rate
   is drawn per device (A1M8: 7.7-8.4 Hz recorded) and jitters per revolution, so samples per revolution vary;
@@ -25,69 +25,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from runtime.lidar.profiles import PROFILES, LidarProfile, get_profile
 from sim.world.raycast import cast_rays_xy
 from sim.world.world import World
 
-__all__ = ["LidarOptions", "LidarPreset", "LidarModel", "LidarSamples", "PRESETS", "get_preset"]
+__all__ = ["LidarOptions", "LidarModel", "LidarSamples", "LidarPreset", "PRESETS", "get_preset"]
 
 
-@dataclass(frozen=True)
-class LidarPreset:
-    """Datasheet and recorded facts for one device model."""
-
-    name: str
-    model_id: int
-    """The GET_INFO model byte."""
-    firmware: tuple[int, int]
-    """(major, minor) as GET_INFO reports them."""
-    hardware: int
-    baudrate: int
-    sample_rate_hz: float
-    """Normal-mode samples per second."""
-    scan_rate_range_hz: tuple[float, float]
-    """Each device instance spins at a rate drawn from this range (recorded units, not the datasheet)."""
-    scan_rate_randomisation_hz: tuple[float, float]
-    """The wider range used for domain randomisation."""
-    min_range_m: float = 0.15
-    max_range_m: float = 12.0
-    beam_offset_m: float = 0.024
-    """Lateral offset of the laser from the rotation centre (fitted on two A1 units)."""
-    beam_angle_deg: float = 7.9
-    """The beam points this far behind the encoder mark."""
-    range_noise_mm: float = 0.5
-    range_noise_rel: float = 0.002
-    """Range noise sigma = range_noise_mm + range_noise_rel * distance."""
-
-
-PRESETS: dict[str, LidarPreset] = {
-    "A1M8": LidarPreset(
-        name="A1M8",
-        model_id=0x18,
-        firmware=(1, 29),
-        hardware=7,
-        baudrate=115200,
-        sample_rate_hz=2000.0,
-        scan_rate_range_hz=(7.7, 8.4),
-        scan_rate_randomisation_hz=(5.5, 8.5),
-    ),
-    "A2M8": LidarPreset(
-        name="A2M8",
-        model_id=0x28,
-        firmware=(1, 27),
-        hardware=5,
-        baudrate=115200,
-        sample_rate_hz=2000.0,
-        scan_rate_range_hz=(9.5, 10.5),
-        scan_rate_randomisation_hz=(5.0, 15.0),
-    ),
-}
-
-
-def get_preset(name: str) -> LidarPreset:
-    try:
-        return PRESETS[name]
-    except KeyError:
-        raise ValueError(f"unknown lidar model {name!r} (known: {', '.join(PRESETS)})") from None
+LidarPreset = LidarProfile
+"""The old names of the device profiles (runtime/lidar/profiles.py), for callers not yet moved."""
+PRESETS = PROFILES
+get_preset = get_profile
 
 
 @dataclass(frozen=True)
@@ -98,9 +46,9 @@ class LidarOptions:
     """
 
     scan_rate_hz: float | None = None
-    """Fixed scan rate; None draws one per instance from `scan_rate_range_hz` (or the preset's)."""
+    """Fixed scan rate; None draws one per instance from `scan_rate_range_hz` (or the profile's)."""
     scan_rate_range_hz: tuple[float, float] | None = None
-    """Override of the preset's range to draw the scan rate from (e.g. the randomisation range)."""
+    """Override of the profile's range to draw the scan rate from (e.g. the randomisation range)."""
     rate_jitter_rel: float = 0.002
     """Relative standard deviation of the scan rate from one revolution to the next."""
     dropout_rate: float = 0.42
@@ -110,7 +58,7 @@ class LidarOptions:
     grazing_deg: float = 75.0
     """Beyond this incidence angle the chance of a return falls linearly to zero at 89 deg."""
     range_noise_scale: float = 1.0
-    """Multiplies the preset's range noise."""
+    """Multiplies the profile's range noise."""
     mount_yaw_error_deg: float = 0.0
     """True mount yaw minus the nominal one (a calibration error the policy must tolerate)."""
     zero_quality_share: float = 1 / 3
@@ -158,7 +106,7 @@ class LidarModel:
     """One simulated device in one world, producing samples in time order (seeded)."""
 
     world: World
-    preset: LidarPreset = field(default_factory=lambda: PRESETS["A1M8"])
+    profile: LidarProfile = field(default_factory=lambda: PROFILES["A1M8"])
     mount_yaw_deg: float = 0.0
     """Nominal mount yaw: the forward mark's direction in the robot frame, counter-clockwise degrees."""
     options: LidarOptions = field(default_factory=LidarOptions)
@@ -167,7 +115,7 @@ class LidarModel:
 
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng(self.seed)
-        o, p = self.options, self.preset
+        o, p = self.options, self.profile
         if o.scan_rate_hz is not None:
             self.base_scan_rate_hz = float(o.scan_rate_hz)
         else:
@@ -190,7 +138,7 @@ class LidarModel:
 
     def time_of_next_scan_start_s(self) -> float:
         """Time of the next sample that will carry the start flag (the encoder passing 0)."""
-        step = 360.0 * self._rev_rate_hz / self.preset.sample_rate_hz
+        step = 360.0 * self._rev_rate_hz / self.profile.sample_rate_hz
         k = 0 if self._flag_next else math.ceil((360.0 - self._phase_deg) / step)
         return self._t_next + k * self.sample_period_s
 
@@ -202,7 +150,7 @@ class LidarModel:
     def generate(self, t_end_s: float, pose_fn: PoseFn | None) -> LidarSamples:
         """Every sample with time <= t_end_s not produced yet. pose_fn None: advance silently."""
         times, phases, flags = [], [], []
-        sr = self.preset.sample_rate_hz
+        sr = self.profile.sample_rate_hz
         while self._t_next <= t_end_s + 1e-12:
             step = 360.0 * self._rev_rate_hz / sr
             if self._flag_next:
@@ -239,7 +187,7 @@ class LidarModel:
 
     @np.errstate(invalid="ignore", over="ignore")
     def _measure(self, t: np.ndarray, enc_deg: np.ndarray, flag: np.ndarray, pose_fn: PoseFn) -> LidarSamples:
-        p, o = self.preset, self.options
+        p, o = self.profile, self.options
         n = t.shape[0]
         x, y, yaw = pose_fn(t)
         mount = math.radians(self.mount_yaw_deg + o.mount_yaw_error_deg)

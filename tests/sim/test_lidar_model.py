@@ -1,10 +1,15 @@
-"""The lidar model against the statistics of physical A1 recordings (rplidar-real-data.md)."""
+"""The lidar model against the statistics of physical A1 recordings (docs/rplidar.md,
+"What physical A1 units send")."""
+
+import dataclasses
 
 import numpy as np
 import pytest
 
+from runtime.lidar.profiles import EXPRESS, PROFILES, STANDARD, LidarProfile, ScanMode
 from sim.body.simulation import Simulation
-from sim.lidar.model import PRESETS, LidarOptions
+from sim.lidar import model
+from sim.lidar.model import LidarOptions
 from sim.lidar.stats import revolution_stats
 from sim.world.world import paper_world, random_world
 
@@ -101,7 +106,7 @@ def test_samples_carry_their_own_time_and_pose():
     r = sim.next_revolution()
     r = sim.next_revolution()
     dt = np.diff(r.t_s)
-    assert np.allclose(dt, 1 / PRESETS["A1M8"].sample_rate_hz)
+    assert np.allclose(dt, 1 / PROFILES["A1M8"].sample_rate_hz)
     assert r.t_complete_s == pytest.approx(r.t_s[-1] + dt[0])
 
 
@@ -116,3 +121,17 @@ def test_same_seed_same_samples():
     for ra, rb in zip(a, b):
         np.testing.assert_array_equal(ra.angle_deg, rb.angle_deg)
         np.testing.assert_array_equal(ra.distance_mm, rb.distance_mm)
+
+
+def test_device_profiles_under_their_old_names_too():
+    assert model.get_preset("A2M8") is PROFILES["A2M8"] and model.PRESETS is PROFILES
+    assert model.LidarPreset is LidarProfile
+    a1 = PROFILES["A1M8"]
+    assert a1.sample_rate_hz == 2000.0 and a1.scan_mode(EXPRESS).sample_rate_hz == 4000.0
+    assert a1.scan_mode("Boost") is None
+    with pytest.raises(ValueError, match="unknown lidar model 'A9'"):
+        model.get_preset("A9")
+    with pytest.raises(ValueError, match="must start with 'Standard'"):
+        dataclasses.replace(a1, scan_modes=(ScanMode(EXPRESS, 4000.0),))
+    with pytest.raises(ValueError, match="distinct"):
+        dataclasses.replace(a1, scan_modes=(ScanMode(STANDARD, 2000.0), ScanMode(STANDARD, 2000.0)))

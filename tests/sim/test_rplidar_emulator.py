@@ -1,6 +1,6 @@
 """The real rplidar 0.9.5 driver against the emulated RPLidar on a real pty (in-process loop thread), and
-the `lidarpilot emulate` process. Each fault is checked for the symptom the real device shows (rplidar.md,
-"Hazards"). The driver is connected before the emulated clock starts, so no test races the fault windows.
+the `lidarpilot emulate` process. Each fault is checked for the symptom the real device shows (docs/rplidar.md,
+"Driver hazards"). The driver is connected before the emulated clock starts, so no test races the fault windows.
 """
 
 from __future__ import annotations
@@ -21,12 +21,13 @@ import pytest
 import rplidar
 import serial
 
+from runtime.lidar.profiles import PROFILES
 from sim.body.simulation import Simulation
 from sim.devices import rplidar_protocol as p
 from sim.devices.emulate import DEFAULT_STEP_S, Emulation
 from sim.devices.faults import parse_fault
 from sim.devices.rplidar_emulator import HEALTH_ERROR_CODE, HEALTH_WARNING_CODE, PtyRPLidar, RPLidarEmulator
-from sim.lidar.model import PRESETS, LidarSamples
+from sim.lidar.model import LidarSamples
 from sim.world.world import load_world
 
 pytestmark = pytest.mark.timeout(60)
@@ -84,7 +85,7 @@ def reference_samples(seed, n_steps):
 def test_driver_yields_exactly_the_model_samples():
     with emulator() as (emu, lid, drv):
         info = drv.get_info()
-        pre = PRESETS["A1M8"]
+        pre = PROFILES["A1M8"]
         assert info["model"] == pre.model_id and info["firmware"] == pre.firmware
         assert info["hardware"] == pre.hardware and len(info["serialnumber"]) == 32
         assert drv.get_health() == ("Good", 0)
@@ -132,6 +133,21 @@ def test_samplerate_reset_banner_and_unknown_bytes():
         assert banner.startswith(b"RP LIDAR System.\r\nFirmware Ver 1.29")
 
 
+def test_samplerate_reports_the_profiles_express_rate():
+    # GET_SAMPLERATE answers the standard and the express sample periods, in microseconds: an A2M8's
+    # express mode is 8 kHz (the A1M8's 4 kHz is checked above).
+    sim = Simulation(load_world("paper"), POSE, lidar_model="A2M8")
+    with RPLidarEmulator(sim) as lidar, serial.Serial(lidar.path, timeout=0) as ser:
+        ser.write(p.request(p.GET_SAMPLERATE))
+        reply, t = b"", 0.0
+        while len(reply) < 11 and t < 1.0:
+            t += DEFAULT_STEP_S
+            lidar.service(t)
+            time.sleep(0.001)
+            reply += ser.read(64)
+        assert reply == p.SAMPLERATE_DESCRIPTOR + struct.pack("<HH", 500, 125)
+
+
 def test_motor_pwm_zero_stops_samples_until_restarted():
     with emulator() as (emu, lid, drv):
         drv.stop_motor()  # PWM 0 (then DTR, which a pty refuses)
@@ -153,7 +169,7 @@ def test_stale_start_confuses_the_driver_until_stop_and_flush():
             assert "Incorrect descriptor starting bytes" in str(e)
         else:
             assert isinstance(res, str)  # "Data in buffer, you can't have info !"
-        drv.stop()  # the fix from rplidar.md: STOP, then flush
+        drv.stop()  # the fix from docs/rplidar.md, hazard 2: STOP, then flush
         assert drv.get_info()["model"] == 24
 
 
