@@ -1,6 +1,6 @@
 """The device side of the RPLidar serial protocol: what an RPLidar sends, byte for byte.
 
-Everything here is the inverse of what `rplidar` 0.9.5 decodes (see ../shared/reference/rplidar.md):
+Everything here is the inverse of what `rplidar` 0.9.5 decodes (see docs/rplidar.md, "Wire protocol"):
   - response descriptors `A5 5A | u32 length(30 bits) + mode(2 bits) | type`;
   - the GET_INFO (20 B), GET_HEALTH (3 B) and GET_SAMPLERATE (4 B) bodies;
   - normal-mode 5-byte samples, for which `encode_samples` exactly inverts the driver's `_process_scan`
@@ -87,7 +87,7 @@ def info_body(model: int, firmware: tuple[int, int], hardware: int, serial: byte
 def health_body(status: int, error_code: int) -> bytes:
     """GET_HEALTH body: status byte (0 good, 1 warning, 2 error) then the error code, u16 little-endian.
 
-    The driver decodes the code as `(raw[1] << 8) + raw[2]`, i.e. byte-swapped (rplidar.md hazard 3):
+    The driver decodes the code as `(raw[1] << 8) + raw[2]`, i.e. byte-swapped (docs/rplidar.md, hazard 3):
     what it reports for code c is `swap16(c)`. The device sends little-endian; so do we.
     """
     if status not in (HEALTH_GOOD, HEALTH_WARNING, HEALTH_ERROR):

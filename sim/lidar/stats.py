@@ -1,4 +1,5 @@
-"""The statistics of rplidar-real-data.md, computed on any stream of iter_measures() revolutions.
+"""The statistics of physical A1 recordings (docs/rplidar.md, "What physical A1 units send"), computed on any
+stream of iter_measures() revolutions.
 
 Used by the test that holds the lidar model to the recordings and by `lidarpilot bench lidar`, which prints
 them beside the recorded figures.
@@ -13,7 +14,7 @@ import numpy as np
 
 from runtime.lidar.revolution import Revolution
 
-# (low, high) bands around the recorded figures (two physical A1M8-R6 units, rplidar-real-data.md)
+# (low, high) bands around the recorded figures (two physical A1M8-R6 units, docs/rplidar.md)
 RECORDED = {
     "samples_per_revolution": (250.0, 261.0),
     "zero_fraction": (0.42, 0.48),

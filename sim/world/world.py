@@ -150,7 +150,7 @@ class World:
 
 
 def paper_world() -> World:
-    """The paper's room (paper-errata.md): 4 x 4 m, cylinders of radius 0.15 m at (+-0.6, +-0.6)."""
+    """The paper's room (as docs/paper.md reads it): 4 x 4 m, cylinders of radius 0.15 m at (+-0.6, +-0.6)."""
     cyl = tuple(Cylinder(sx * 0.6, sy * 0.6, 0.15) for sx in (1, -1) for sy in (1, -1))
     return World(4.0, 4.0, cylinders=cyl, name="paper")
 

@@ -30,7 +30,7 @@ def test_encode_samples_inverts_process_scan(batch):
 
 
 def test_encode_sample_matches_reference_bytes():
-    # new scan, quality 15, 354.5 deg (q6 22688), 1234.25 mm (q2 4937): computed by hand from rplidar.md.
+    # new scan, quality 15, 354.5 deg (q6 22688), 1234.25 mm (q2 4937): computed by hand from docs/rplidar.md.
     raw = p.encode_sample(True, 15, 354.5, 1234.25)
     assert raw == bytes((15 << 2 | 0b01, ((22688 & 0x7F) << 1) | 1, 22688 >> 7, 4937 & 0xFF, 4937 >> 8))
     assert p.encode_sample(False, 0, 0.0, 0.0) == bytes((0b10, 1, 0, 0, 0))
@@ -80,7 +80,7 @@ def test_bodies_and_request_bytes_match_the_driver():
     body = p.info_body(24, (1, 29), 7, bytes(range(16)))
     assert body[:4] == bytes((24, 29, 1, 7))
     assert p.health_body(2, 0x8001) == bytes((2, 0x01, 0x80))
-    # The driver reads the code byte-swapped (rplidar.md hazard 3).
+    # The driver reads the code byte-swapped (docs/rplidar.md, hazard 3).
     raw = p.health_body(2, 0x1234)
     assert (raw[1] << 8) + raw[2] == p.swap16(0x1234) == 13330
     assert struct.unpack("<HH", p.samplerate_body(500, 250)) == (500, 250)
