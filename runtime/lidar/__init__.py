@@ -1,1 +1,47 @@
-"""The RPLidar on the robot: the revolution type, and the reader that turns the serial stream into revolutions."""
+"""The RPLidar on the robot: the revolution type, and the reader that turns the serial stream into revolutions.
+
+Modules, one owner of state each:
+
+- `revolution`: the `Revolution` type (also used by sim and training);
+- `protocol`: the wire facts (command bytes, descriptor types, sample layout);
+- `port`: the guarded serial port (`GuardedSerial`: deadline-bounded waits, DTR on a pty, DTR kept on close);
+- `device`: the device conversation (`Device`: start sequence, health, RESET polling, stop and motor off);
+- `frames`: one decoder per wire format, each yielding the same sample arrays (`DecodedFrames`);
+- `assembly`: revolutions from samples, and the one plausibility check (`plausibility`);
+- `reader`: `LidarReader`, the thread and its state machine (`LidarState`), which the daemon uses.
+
+The reader speaks the device's protocol itself (docs/rplidar.md, "Wire protocol"); the `rplidar` 0.9.5
+driver is not used on the robot, and no module here touches its private attributes (a test checks that).
+Each hazard of docs/rplidar.md, "Driver hazards", and what is done about it:
+
+ 1. No read timeout (the driver's `_read_response` spins on `inWaiting()` forever): every exchange here runs
+    inside a `GuardedSerial.deadline()`, and reading a reply raises `LidarTimeout` once it has passed; the
+    sample stream is read with pyserial's own timeout (`device.POLL_S`) and a silence restarts the stream.
+ 2. Stale stream at start-up: listen first (bytes arriving unasked are counted as `lidar_stale_stream`),
+    STOP, flush until the line is quiet, then GET_INFO and GET_HEALTH; a request made while bytes wait, a
+    bad descriptor or a short reply is a failed start, retried.
+ 3. Health code byte-swapped by the driver: `Device.get_health` decodes the u16 little-endian as it is
+    (0x8001, not 384); `decode_health_code` swaps the stock driver's value back, for code that uses it.
+ 4. No resync after a lost byte: every frame is checked (S xor !S, check bit, angle < 360 deg); the first
+    bad frame ends the stream (STOP, restart). Misaligned frames that pass both check bits are caught at
+    the revolution: sample count, angle steps and total angular travel must be plausible, and
+    REJECTS_BEFORE_RESTART implausible revolutions in a row restart the stream.
+ 5. Reconnect: after an I/O error, or repeated failed starts, the port is closed and a fresh `Device` (with
+    a fresh port and no state from the old one) is opened, with back-off.
+ 6. Unplug surfaces as OSError / SerialException: both mean "reconnect", never a crash.
+ 7. Revolutions with <= 5 valid samples: assembled here from every sample, so empty ones are delivered.
+ 8. The first revolution after every (re)start is partial: everything before the first start flag is dropped;
+    a revolution is complete when the next start flag arrives.
+ 9. `max_buf_meas`: not used (no `iter_measures`); a backlog is read in one block and only its newest
+    complete revolution is published (the older ones are counted as skipped).
+10. Express mode: not used (normal mode only); `frames.DECODERS` is where other formats' decoders go.
+11. Closing the port drops DTR (an A1's motor starts again): on exit the motor is stopped (PWM 0, DTR
+    high) and HUPCL is cleared first, so closing leaves DTR as it is.
+12. DTR on a pty raises ENOTTY: `GuardedSerial.setDTR` tolerates ENOTTY/EINVAL.
+
+Performance: the stock `iter_measures` wakes every 1 ms while fewer than 5 bytes wait and formats a hex dump
+of each sample for a debug call. Here the port is read at most every `read_interval_ms`, everything waiting
+is taken at once, the 5-byte frames are decoded with numpy (`frames.decode_frames` gives exactly the values
+`rplidar._process_scan` gives for the same bytes; tests/runtime/test_lidar_reader.py compares them), and the
+angle steps are folded into running statistics block by block.
+"""

@@ -1,0 +1,115 @@
+"""Frame decoding: one decoder per wire format, each turning the bytes of a scan stream into sample arrays.
+
+Every decoder yields the same `DecodedFrames` (new_scan bool, quality int16, angle_deg float64, distance_mm
+float64, plus where the stream first went bad), which is what the revolution assembler
+(runtime/lidar/assembly.py) takes; so a new scan mode is a new `FrameDecoder`, registered in `DECODERS` under
+its response descriptor's data type, and nothing downstream changes. Today there is one: the legacy 5-byte
+SCAN sample (normal mode; docs/rplidar.md, "Wire protocol"). Express (capsuled), ultra capsuled and dense
+capsuled are the ones to come: a decoder is an object, not a function, so that a format whose samples depend
+on the previous frame (a capsule's angles are interpolated to the next capsule's start angle) keeps that
+state, and the bytes of a partial frame, between blocks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar, Protocol
+
+import numpy as np
+
+from runtime.lidar.protocol import ANGLE_Q6_FULL_TURN, SAMPLE_LEN, TYPE_SCAN
+
+__all__ = ["DecodedFrames", "FrameDecoder", "LegacyScanDecoder", "DECODERS", "decode_frames", "FRAME_LEN"]
+
+FRAME_LEN = SAMPLE_LEN
+
+
+@dataclass(frozen=True)
+class DecodedFrames:
+    """Samples decoded from a block of the stream, in order.
+
+    `first_bad` is the index of the first sample that came from a frame the format's checks refuse (for
+    the legacy format: the frames `rplidar._process_scan` raises on, 'New scan flags mismatch' and 'Check bit
+    not equal to 1', and an angle >= 360 deg, a value no device sends: only a corrupted or misaligned frame
+    carries it); len(self) when every frame is good. Samples [0, first_bad) are good; nothing from first_bad
+    on may be used (the framing is lost: the stream is restarted). `bad_reason` names why.
+    """
+
+    new_scan: np.ndarray  # bool
+    quality: np.ndarray  # int16
+    angle_deg: np.ndarray  # float64
+    distance_mm: np.ndarray  # float64
+    first_bad: int
+    bad_reason: str
+
+    def __len__(self) -> int:
+        return int(self.new_scan.shape[0])
+
+
+class FrameDecoder(Protocol):
+    """One wire format's decoder, fed the scan stream block by block."""
+
+    descriptor_type: ClassVar[int]
+    """The data type byte of the scan's response descriptor that announces this format."""
+
+    def feed(self, data: bytes) -> DecodedFrames | None:
+        """The samples of the whole frames completed by `data` (None if none); a partial frame is kept."""
+        ...
+
+    def reset(self) -> None:
+        """Forget the kept bytes and any state from earlier frames (the stream was restarted)."""
+        ...
+
+
+def decode_frames(data: bytes | bytearray | memoryview) -> DecodedFrames:
+    """Decode the whole legacy 5-byte frames at the start of `data` (a trailing partial frame is ignored),
+    exactly as `rplidar._process_scan` decodes each one."""
+    n = len(data) // FRAME_LEN
+    a = np.frombuffer(data, dtype=np.uint8, count=n * FRAME_LEN).reshape(n, FRAME_LEN)
+    b0 = a[:, 0]
+    s = b0 & 1
+    inv = (b0 >> 1) & 1
+    flag_bad = s == inv
+    check_bad = (a[:, 1] & 1) != 1
+    q6 = (a[:, 1] >> 1).astype(np.int32) + (a[:, 2].astype(np.int32) << 7)
+    angle_bad = q6 >= ANGLE_Q6_FULL_TURN
+    bad = flag_bad | check_bad | angle_bad
+    first_bad, reason = n, ""
+    if n and bad.any():
+        first_bad = int(np.argmax(bad))
+        if flag_bad[first_bad]:
+            reason = "new scan flags mismatch"
+        elif check_bad[first_bad]:
+            reason = "check bit not equal to 1"
+        else:
+            reason = f"angle {q6[first_bad] / 64.0:.2f} deg out of range"
+    return DecodedFrames(
+        new_scan=s.astype(bool),
+        quality=(b0 >> 2).astype(np.int16),
+        angle_deg=q6 / 64.0,
+        distance_mm=(a[:, 3].astype(np.int32) + (a[:, 4].astype(np.int32) << 8)) / 4.0,
+        first_bad=first_bad,
+        bad_reason=reason,
+    )
+
+
+class LegacyScanDecoder:
+    """The legacy SCAN / FORCE_SCAN stream: 5-byte frames, each one sample, no state beyond a partial frame."""
+
+    descriptor_type: ClassVar[int] = TYPE_SCAN
+
+    def __init__(self) -> None:
+        self._pending = b""
+
+    def feed(self, data: bytes) -> DecodedFrames | None:
+        buf = self._pending + data if self._pending else data
+        n = len(buf) // FRAME_LEN
+        self._pending = buf[n * FRAME_LEN:]
+        return decode_frames(buf) if n else None
+
+    def reset(self) -> None:
+        self._pending = b""
+
+
+DECODERS: dict[int, type[FrameDecoder]] = {LegacyScanDecoder.descriptor_type: LegacyScanDecoder}
+"""Decoder per scan response descriptor data type."""
