@@ -138,6 +138,7 @@ class Daemon:
         self.exit_reason = ""
         self.first_command_t: float | None = None
         self.realtime_warnings: list[str] = []
+        self._last_seq = -1
         self._base_alive_seen = False
         self._last_base_alive = False
         self._last_base_degraded = False
@@ -241,36 +242,42 @@ class Daemon:
     def _loop(self) -> None:
         if self._stop_request is not None:
             return
-        reader, base, sup = self.reader, self.base, self.supervisor
-        stale_after = self.cfg.supervisor.stale_revolutions
-        last_seq = -1
         while self._stop_request is None:
-            upd = reader.latest
-            now = self._clock()
-            if upd is not None and upd.seq != last_seq:
-                last_seq = upd.seq
-                self._decide(upd)
-                if self.cfg.max_decisions and self.decisions >= self.cfg.max_decisions:
-                    self.request_stop(f"max_decisions: {self.cfg.max_decisions} decisions made")
-                elif self.cfg.exit_on_goal and self.goals is not None and self.goals.done:
-                    self.request_stop("exit_on_goal: last goal reached")
-                self.gc.idle()
-                continue
-            base_state = base.state()
-            self._track_base(base_state)
-            view = LidarView(reader.state, reader.generation, reader.revolution_period_s)
-            reason = sup.hazard(now, view, None if upd is None else upd.revolution,
-                                None if upd is None else upd.generation, base_state)
-            if reason is not None and reason != sup.stop_reason:
-                base.stop()
-                sup.note_stop(reason, now)
-            wait = MAX_WAIT_S
-            if upd is not None and sup.stop_reason is None:
-                stale_at = upd.revolution.t_complete_s + stale_after * view.period_s
-                wait = min(wait, max(stale_at - self._clock(), 0.0) + 1e-4)
-            self._wake.wait(wait)
-            self._wake.clear()
+            wait = self.step()
+            if wait is not None:
+                self._wake.wait(wait)
+                self._wake.clear()
         self.exit_reason = self.exit_reason or self._stop_request
+
+    def step(self) -> float | None:
+        """One pass of the loop: decide on a new revolution, or else have the supervisor watch the devices
+        (a stop it calls for is sent at once). Returns how long to sleep before the next pass, None after a
+        decision (the next pass at once)."""
+        reader, base, sup = self.reader, self.base, self.supervisor
+        upd = reader.latest
+        now = self._clock()
+        if upd is not None and upd.seq != self._last_seq:
+            self._last_seq = upd.seq
+            self._decide(upd)
+            if self.cfg.max_decisions and self.decisions >= self.cfg.max_decisions:
+                self.request_stop(f"max_decisions: {self.cfg.max_decisions} decisions made")
+            elif self.cfg.exit_on_goal and self.goals is not None and self.goals.done:
+                self.request_stop("exit_on_goal: last goal reached")
+            self.gc.idle()
+            return None
+        base_state = base.state()
+        self._track_base(base_state)
+        view = LidarView(reader.state, reader.generation, reader.revolution_period_s)
+        stop = sup.watch(now, view, None if upd is None else upd.revolution,
+                         None if upd is None else upd.generation, base_state)
+        if stop is not None:
+            base.stop()
+            sup.note_stop(stop, now)
+        wait = MAX_WAIT_S
+        stale_at = None if upd is None else sup.stale_at(upd.revolution, view)
+        if stale_at is not None:
+            wait = min(wait, max(stale_at - self._clock(), 0.0) + 1e-4)
+        return wait
 
     def _decide(self, upd) -> None:
         t_wake = self._clock()
@@ -280,7 +287,8 @@ class Daemon:
         pose = base.pose()
         self._last_pose = pose
         goals = self.goals
-        reached = goals.update(pose) if goals is not None else False
+        if goals is not None:
+            goals.update(pose)
         goal = goals.current if goals is not None else (0.0, 0.0)
         obs = build_observation(rev.angle_deg, rev.distance_mm, rev.quality, pose, goal, spec)
         t_obs = self._clock()
@@ -299,7 +307,7 @@ class Daemon:
         self._track_base(base_state)
         view = LidarView(reader.state, reader.generation, reader.revolution_period_s)
         verdict = sup.decide(t_policy, view, rev, upd.generation, base_state, proposed,
-                             goal_reached=reached or (goals is not None and goals.done),
+                             goal_reached=goals is not None and goals.at_goal,
                              alternatives=alternatives)
         t_verdict = self._clock()
         # a stop goes out as the base's own stop (zero at once); everything else as a velocity
@@ -317,9 +325,7 @@ class Daemon:
             if self.first_command_t is None:
                 self.first_command_t = t_written
                 self._cpu_at_first_command = _cpu_s()
-            before = sup.overruns_in_row
-            sup.record_latency(latency_ms)
-            if sup.overruns_in_row == self.cfg.supervisor.overrun_limit and before < sup.overruns_in_row:
+            if sup.record_latency(latency_ms):
                 self.faults["latency_overrun"] += 1
         else:
             self.unsent += 1

@@ -2,22 +2,11 @@
 
 It looks at the lidar reader's state and the age of the newest revolution, the raw samples of that
 revolution (not the network's bins), the base's own report and link, the decision latencies, and the goal.
-The rules (docs/runtime.md, "Stops"), checked in this order; the first that holds is the stop's reason:
-
-  lidar_<state>   the reader is not "ok" (stale, resyncing, reconnecting, health_error, starting, ...)
-  no_scan         no revolution yet
-  stale_scan      the newest revolution is older than `stale_revolutions` revolution periods, or it was
-                  recorded before the reader's current stream (an earlier generation), or it completed
-                  before the last base fault cleared: data from before a fault never drives after it
-  base_link_lost  the base reports no contact
-  base_link_degraded  the base link delivers damaged frames (what passes may be wrong too)
-  bumper / cliff / wheel_drop   the base says so
-  latency_overrun `overrun_limit` decisions in a row over the latency budget (until one meets it again)
-  policy_fault    the network's output was not finite
-  goal_reached    the current goal is within the goal radius (the last goal: until the daemon exits)
-  too_close       a valid return in the corridor of travel is nearer than `stop_distance_m`, for the
-                  network's choice and (with `shield`, the default) for each of its other actions in
-                  order of Q-value: the first clear one is driven instead (`shield_overrides`)
+The rules are one ordered table, runtime/stops.py (`RULES`; docs/runtime.md, "Stops"): the first row that
+holds is the stop's reason. `hazard` checks the rows that need no decision (the daemon's watch between
+revolutions, `watch`); `decide` checks them all on a decision. After a too_close stop, the shield (with
+`shield`, the default) tries the network's other actions in order of Q-value and drives the first whose
+corridor is clear (`shield_overrides`).
 
 A stop is zero velocity, sent at once (no deceleration ramp: the base ramps by itself). Every other command
 is clamped to |v| <= max_v, |omega| <= max_omega and to the acceleration limits relative to the previous
@@ -37,8 +26,9 @@ import numpy as np
 from firmware_bridge.base import BaseState
 from runtime.config import SupervisorSettings
 from runtime.lidar.revolution import Revolution
+from runtime.stops import PAST_BASE_ROWS, RULES, LidarView, Snapshot, StopReason, first_holding, stale_after_s
 
-__all__ = ["Supervisor", "Verdict", "LidarView", "Goals", "corridor_clearance_m", "corridor_is_clear",
+__all__ = ["Supervisor", "Verdict", "LidarView", "Goals", "StopReason", "corridor_clearance_m", "corridor_is_clear",
            "first_clear", "shield_ranking"]
 
 log = logging.getLogger("lidarpilot.supervisor")
@@ -47,27 +37,13 @@ MAX_ACCEL_DT_S = 0.25
 """The acceleration limit allows the change over at most this long: after a pause the base is at rest
 (or at the last command), not at a velocity that grew while nothing was commanded."""
 MAX_CORRIDOR_TURN_RAD = math.radians(60.0)
-BASE_FAULTS = ("base_link_lost", "base_link_degraded", "bumper", "cliff", "wheel_drop")
-"""After one of these clears, only a revolution completed later may drive (lidar faults need no such rule:
-a restarted stream has a new generation, and a stale revolution is simply too old)."""
-
-
-@dataclass(frozen=True)
-class LidarView:
-    """What the supervisor needs from the reader at one instant."""
-
-    state: str
-    generation: int
-    period_s: float
-
-
 @dataclass(frozen=True)
 class Verdict:
     """The command to send: (v, omega) after limits, or zero with the reason of the stop."""
 
     v_m_s: float
     omega_rad_s: float
-    stop_reason: str | None
+    stop_reason: StopReason | None
     proposed: tuple[float, float] | None
     """What the policy asked for (None on a policy fault)."""
     clamped: bool = False
@@ -91,6 +67,8 @@ class Goals:
         self.radius_m = float(radius_m)
         self.index = 0
         self.reached = 0
+        self.just_reached = False
+        """The last `update` reached a goal."""
 
     @property
     def current(self) -> tuple[float, float]:
@@ -101,8 +79,14 @@ class Goals:
     def done(self) -> bool:
         return self.index >= len(self.goals)
 
+    @property
+    def at_goal(self) -> bool:
+        """The goal_reached rule's input: a goal was reached at the last update, or the last goal before."""
+        return self.just_reached or self.done
+
     def update(self, pose: Sequence[float]) -> bool:
         """Advance past the current goal if the pose is within the radius; True when one was reached now."""
+        self.just_reached = False
         if self.done:
             return False
         gx, gy = self.goals[self.index]
@@ -110,8 +94,8 @@ class Goals:
             log.info("goal %d/%d reached at (%.3f, %.3f)", self.index + 1, len(self.goals), pose[0], pose[1])
             self.index += 1
             self.reached += 1
-            return True
-        return False
+            self.just_reached = True
+        return self.just_reached
 
 
 def corridor_clearance_m(
@@ -155,11 +139,17 @@ def corridor_is_clear(
 ) -> bool:
     """No valid return in the corridor `command` would sweep within the stop distance (the too_close rule;
     also what `lidarpilot evaluate --shield` applies in simulation)."""
-    clearance = corridor_clearance_m(
+    return _stop_corridor_clearance_m(revolution, command, settings, mount_yaw_deg) >= settings.stop_distance_m
+
+
+def _stop_corridor_clearance_m(
+    revolution: Revolution, command: tuple[float, float], settings: SupervisorSettings, mount_yaw_deg: float
+) -> float:
+    """corridor_clearance_m of `command` in the stop corridor the settings give."""
+    return corridor_clearance_m(
         revolution, command[0], command[1], mount_yaw_deg=mount_yaw_deg,
         half_width_m=settings.robot_radius_m + settings.side_margin_m, length_m=settings.stop_distance_m,
     )
-    return clearance >= settings.stop_distance_m
 
 
 def first_clear(
@@ -184,13 +174,13 @@ def shield_ranking(scores: np.ndarray, action: int) -> Iterator[int]:
 
 
 class Supervisor:
-    """Turns a proposed command into the command to send; see the module docstring for the rules."""
+    """Turns a proposed command into the command to send, by the table of runtime/stops.py."""
 
     def __init__(self, settings: SupervisorSettings, *, mount_yaw_deg: float = 0.0):
         self.s = settings
         self.mount_yaw_deg = float(mount_yaw_deg)
         self.stops_by_reason: Counter[str] = Counter()
-        self.stop_reason: str | None = "startup"
+        self.stop_reason: StopReason | None = StopReason.STARTUP
         """The reason of the stop in force (None while driving); "startup" until the first decision."""
         self.budget_overruns = 0
         self.overruns_in_row = 0
@@ -202,6 +192,20 @@ class Supervisor:
         self._t_fault_clear = -math.inf
 
     # -- rules -------------------------------------------------------------------------------------
+    def _evaluate(self, snapshot: Snapshot) -> StopReason | None:
+        """The first row of the table that holds, and the base-fault bookkeeping that the row implies."""
+        i = first_holding(snapshot)
+        if i is not None and RULES[i].refuses_older_data:
+            self._base_fault = True
+        elif self._base_fault and (i is None or i >= PAST_BASE_ROWS):
+            self._base_fault = False  # the base is fine again (seen with a usable lidar)
+            self._t_fault_clear = snapshot.now
+        return None if i is None else RULES[i].reason
+
+    def _snapshot(self, now, lidar, revolution, generation, base, **decision) -> Snapshot:
+        return Snapshot(now, lidar, revolution, generation, base, self.s, self.overruns_in_row, self._base_fault,
+                        self._t_fault_clear, **decision)
+
     def hazard(
         self,
         now: float,
@@ -209,34 +213,24 @@ class Supervisor:
         revolution: Revolution | None,
         generation: int | None,
         base: BaseState,
-    ) -> str | None:
-        """A reason to stop now, whatever the network wants (None if there is none)."""
-        reason = self._hazard(now, lidar, revolution, generation, base)
-        if reason in BASE_FAULTS:
-            self._base_fault = True
-        elif self._base_fault and not (reason or "").startswith(("lidar_", "no_scan", "stale_scan")):
-            self._base_fault = False  # the base is fine again (seen with a usable lidar)
-            self._t_fault_clear = now
-        return reason
+    ) -> StopReason | None:
+        """A reason to stop now, whatever the network wants (None if there is none): the rows of the table
+        that need no decision."""
+        return self._evaluate(self._snapshot(now, lidar, revolution, generation, base))
 
-    def _hazard(self, now, lidar, revolution, generation, base) -> str | None:
-        if lidar.state != "ok":
-            return f"lidar_{lidar.state}"
-        if revolution is None:
-            return "no_scan"
-        if generation != lidar.generation:
-            return "stale_scan"
-        if now - revolution.t_complete_s > self.s.stale_revolutions * lidar.period_s:
-            return "stale_scan"
-        if not base.alive:
-            return "base_link_lost"
-        if base.link_degraded:
-            return "base_link_degraded"
-        if base.hazard is not None:
-            return base.hazard
-        if self.overruns_in_row >= self.s.overrun_limit:
-            return "latency_overrun"
-        return None
+    def watch(self, now: float, lidar: LidarView, revolution: Revolution | None, generation: int | None,
+              base: BaseState) -> StopReason | None:
+        """Between revolutions: the reason of a stop to send now (a new one; None when none is due). The caller
+        sends base.stop() at once, then `note_stop`s it."""
+        reason = self.hazard(now, lidar, revolution, generation, base)
+        return reason if reason is not None and reason != self.stop_reason else None
+
+    def stale_at(self, revolution: Revolution, lidar: LidarView) -> float | None:
+        """While driving, when `revolution` (the newest) turns stale: the loop must look again then. None while
+        stopped (nothing to stop)."""
+        if self.stop_reason is not None:
+            return None
+        return revolution.t_complete_s + stale_after_s(self.s, lidar.period_s)
 
     def decide(
         self,
@@ -254,23 +248,19 @@ class Supervisor:
 
         alternatives: the network's other actions as (v, omega), best first; with `shield` on, the first
         whose corridor is clear replaces a proposal that would be a too_close stop."""
-        reason = self.hazard(now, lidar, revolution, generation, base)
-        if reason is None and revolution.t_complete_s <= self._t_fault_clear:
-            reason = "stale_scan"  # recorded before the last base fault cleared
-        if reason is None and proposed is None:
-            reason = "policy_fault"
-        if reason is None and goal_reached:
-            reason = "goal_reached"
+        clearance = math.inf
+        if proposed is not None:
+            clearance = _stop_corridor_clearance_m(revolution, proposed, self.s, self.mount_yaw_deg)
+        reason = self._evaluate(self._snapshot(now, lidar, revolution, generation, base, decision=True,
+                                               proposed=proposed, goal_reached=goal_reached, clearance_m=clearance))
         command = proposed
         shielded = False
-        if reason is None and not self._clear(revolution, proposed):
-            reason = "too_close"
-            if self.s.shield:
-                alts = list(alternatives)
-                k = first_clear(revolution, alts, self.s, mount_yaw_deg=self.mount_yaw_deg)
-                if k is not None:
-                    reason, command, shielded = None, alts[k], True
-                    self.shield_overrides += 1
+        if reason is StopReason.TOO_CLOSE and self.s.shield:
+            alts = list(alternatives)
+            k = first_clear(revolution, alts, self.s, mount_yaw_deg=self.mount_yaw_deg)
+            if k is not None:
+                reason, command, shielded = None, alts[k], True
+                self.shield_overrides += 1
         if reason is not None:
             self.note_stop(reason, now)
             return Verdict(0.0, 0.0, reason, proposed)
@@ -281,27 +271,28 @@ class Supervisor:
         self._last_cmd, self._last_cmd_t = (v, w), now
         return Verdict(v, w, None, proposed, clamped, shielded)
 
-    def _clear(self, revolution: Revolution, command: tuple[float, float]) -> bool:
-        return corridor_is_clear(revolution, command, self.s, mount_yaw_deg=self.mount_yaw_deg)
-
     def note_stop(self, reason: str, now: float) -> None:
         """Record a stop that is being sent (counted once per episode of one reason)."""
+        reason = StopReason(reason)
         if reason != self.stop_reason:
-            self.stops_by_reason[reason] += 1
-            log.warning("stop: %s", reason) if reason not in ("goal_reached",) else log.info("stop: %s", reason)
+            self.stops_by_reason[reason.value] += 1
+            log.warning("stop: %s", reason) if reason is not StopReason.GOAL_REACHED else log.info("stop: %s", reason)
             self.stop_reason = reason
         self._last_cmd, self._last_cmd_t = (0.0, 0.0), now
 
-    def record_latency(self, latency_ms: float) -> None:
-        """Account one decision's latency (sample that completed the revolution -> command written)."""
+    def record_latency(self, latency_ms: float) -> bool:
+        """Account one decision's latency (sample that completed the revolution -> command written); True when
+        this one makes the run of overruns reach `overrun_limit` (a latency_overrun fault begins)."""
         if latency_ms > self.s.latency_budget_ms:
             self.budget_overruns += 1
             self.overruns_in_row += 1
             if self.overruns_in_row == self.s.overrun_limit:
                 log.warning("decision latency over the %.0f ms budget %d times in a row",
                             self.s.latency_budget_ms, self.overruns_in_row)
+                return True
         else:
             self.overruns_in_row = 0
+        return False
 
     def _limit(self, v: float, w: float, now: float) -> tuple[float, float, bool]:
         s = self.s
