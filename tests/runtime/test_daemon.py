@@ -1,7 +1,9 @@
 """The real `lidarpilot run` process against `lidarpilot emulate` (RPLidar + Kobuki on ptys).
 
 Ground truth is the emulator's log (harness/closed_loop.py): what the emulated base received and where the
-simulated robot went. The policies are small ONNX files made here (tests/policy_models.py).
+simulated robot went. The policies are small ONNX files made here (tests/policy_models.py). Only what needs a
+real process is here (exit codes, signals, ptys, the record replayed by the CLI); the stop rules through the
+daemon are tested in-process, fast, in test_daemon_inprocess.py.
 """
 
 from __future__ import annotations

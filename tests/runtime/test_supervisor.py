@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,6 +12,7 @@ import pytest
 from firmware_bridge.base import BaseState
 from runtime.config import SupervisorSettings
 from runtime.lidar.revolution import Revolution
+from runtime.stops import RULES, StopKind, StopReason
 from runtime.supervisor import Goals, LidarView, Supervisor, corridor_clearance_m
 
 OK_BASE = BaseState(alive=True)
@@ -187,3 +190,55 @@ def test_goals_in_order():
     assert not g.update((0.9, 0.05, 0.0))
     assert g.update((1.0, 0.9, 1.5)) and g.done and g.reached == 2
     assert g.current == (1.0, 1.0)
+
+
+# -- the table ------------------------------------------------------------------------------------------
+REASONS = ["startup", "lidar_starting", "lidar_stale", "lidar_resyncing", "lidar_reconnecting", "lidar_health_error",
+           "lidar_closed", "no_scan", "stale_scan", "base_link_lost", "base_link_degraded", "bumper", "cliff",
+           "wheel_drop", "latency_overrun", "policy_fault", "goal_reached", "too_close"]
+
+
+def test_the_reasons_are_todays_strings_and_the_table_has_every_one():
+    assert [r.value for r in StopReason] == REASONS
+    assert {rule.reason for rule in RULES} == set(StopReason) - {StopReason.STARTUP}  # startup: before any rule
+    assert all(isinstance(rule.kind, StopKind) and rule.clears for rule in RULES)
+    # the base faults refuse older data; the rows that need a decision come after every other row
+    assert [str(r.reason) for r in RULES if r.refuses_older_data] == \
+        ["base_link_lost", "base_link_degraded", "bumper", "cliff", "wheel_drop"]
+    at = [r.at_decision for r in RULES]
+    assert at == sorted(at)
+
+
+def _docs_stop_table() -> list[tuple[str, str]]:
+    text = (Path(__file__).resolve().parents[2] / "docs" / "runtime.md").read_text(encoding="utf-8")
+    section = text.split("\n## Stops\n", 1)[1].split("\n## ", 1)[0]
+    rows = [ln.split("|")[1:-1] for ln in section.splitlines() if re.match(r"\| \d+ \|", ln)]
+    return [(re.fullmatch(r" `(\w+)` ", r[1]).group(1), r[2].strip()) for r in rows]
+
+
+def test_the_docs_stop_table_is_the_table():
+    docs = _docs_stop_table()
+    assert docs, "docs/runtime.md has a stop table"
+    assert all(reason in {m.value for m in StopReason} for reason, _ in docs)
+    assert docs == [(rule.reason.value, rule.kind.value) for rule in RULES]
+
+
+def test_a_reader_state_no_row_names_still_stops():
+    s = sup()
+    assert s.hazard(10.01, view("warming_up"), revolution(), 1, OK_BASE) == "lidar_stale"
+
+
+def test_every_hazard_the_base_reports_is_a_row():
+    for flag in ("bumper", "cliff", "wheel_drop"):
+        st = BaseState(alive=True, **{flag: True})
+        assert sup().hazard(10.01, view(), revolution(), 1, st) == st.hazard
+
+
+def test_between_revolutions_only_the_rows_that_need_no_decision():
+    s = sup()
+    ring = revolution([(0.2 * math.cos(a), 0.2 * math.sin(a)) for a in np.radians(range(0, 360, 10))])
+    assert s.hazard(10.01, view(), ring, 1, OK_BASE) is None  # too_close needs a command
+    assert s.watch(10.01, view("stale"), ring, 1, OK_BASE) == "lidar_stale"
+    s.note_stop(StopReason.LIDAR_STALE, 10.01)
+    assert s.watch(10.02, view("stale"), ring, 1, OK_BASE) is None  # already in force: nothing to send
+    assert s.stops_by_reason == {"lidar_stale": 1}
