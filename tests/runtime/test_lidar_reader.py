@@ -1,8 +1,10 @@
 """runtime.lidar.reader against the real rplidar 0.9.5 driver code and the emulated RPLidar on a real pty.
 
 Decoding is compared with the driver's own `_process_scan` and `iter_measures` on the same bytes; every
-hazard of ../shared/reference/rplidar.md is driven by the emulator's matching fault, and what the reader
-publishes is compared sample for sample with what the emulator sent.
+hazard of docs/rplidar.md ("Driver hazards") is driven by the emulator's matching fault, and what the reader
+publishes is compared sample for sample with what the emulator sent. The reader's parts have their own tests:
+test_lidar_state.py (the state machine), test_lidar_assembly.py (the plausibility check),
+test_lidar_driver_privacy.py (no driver internals in runtime/lidar).
 """
 
 from __future__ import annotations
