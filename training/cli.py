@@ -60,6 +60,11 @@ def train_command(argv: list[str]) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, _sigterm)
+    # Ctrl-C / kill -INT saves a checkpoint even where SIGINT was inherited ignored: a job started in the
+    # background by a non-interactive shell (`make test &`, nohup, CI) ignores it, and Python then installs
+    # no KeyboardInterrupt handler of its own, so the signal would do nothing at all. (The training loop
+    # itself turns both signals into a stop request: training/train.py _StopRequests.)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
     try:
         overrides = dict(parse_override(x) for x in args.set) if args.resume else None

@@ -17,7 +17,9 @@ from __future__ import annotations
 import csv
 import json
 import math
+import signal
 import sys
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -95,6 +97,35 @@ class _Csv:
 
     def close(self) -> None:
         self.f.close()
+
+
+class _StopRequests:
+    """While the loop runs, Ctrl-C (SIGINT) and `kill` (SIGTERM) set `requested`, read between steps.
+
+    Raising KeyboardInterrupt wherever the signal lands loses it: most of a step runs in pymunk, whose
+    cffi callbacks print and drop any exception raised in them, and the run would go on. A second signal
+    raises KeyboardInterrupt at once (e.g. during a long evaluation). Handlers can be set only in the
+    main thread; elsewhere `requested` stays False and KeyboardInterrupt is the only way, as before."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: dict[int, Any] = {}
+
+    def _request(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def install(self) -> None:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._request) for s in self.SIGNALS}
+
+    def restore(self) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+        self._previous = {}
 
 
 def _truncate_csv(path: Path, max_step: int) -> None:
@@ -263,8 +294,13 @@ def train(
         last_eval = float(np.mean([m["success_rate"] for m in metrics.values()]))
         eval_s += time.perf_counter() - t_eval
 
+    stop = _StopRequests()
+    stop.install()
     try:
         while step < steps:
+            if stop.requested:
+                interrupted = True
+                break
             epsilon = 1.0 if step < p.learning_starts else linear_schedule(
                 p.epsilon_start, p.epsilon_end, p.exploration_steps, step - p.learning_starts)
             actions = agent.act(obs, epsilon, act_rng)
@@ -316,11 +352,12 @@ def train(
                         f"{sps:.0f} steps/s ep {episode} ret {np.mean(recent_ret):.0f} "
                         f"succ {np.mean(recent_succ):.2f} eval {last_eval:.2f} eps {epsilon:.2f}",
                         refresh=False)
-        if last_eval_step != step:
+        if last_eval_step != step and not interrupted:
             run_eval()
     except KeyboardInterrupt:
         interrupted = True
     finally:
+        stop.restore()
         save_last()
         ep_csv.close()
         ev_csv.close()

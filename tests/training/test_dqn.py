@@ -208,30 +208,70 @@ def test_resume_with_overrides_changes_those_fields_and_the_optimizer_rate(tmp_p
     assert all(g["lr"] == 2.5e-5 for g in after["agent"]["optimizer"]["param_groups"])
 
 
-@pytest.mark.timeout(120)
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@pytest.mark.timeout(600)
 def test_ctrl_c_saves_a_checkpoint(tmp_path):
+    """SIGINT mid-run: exit 130 with last.pt and replay.pt.
+
+    The child starts with SIGINT ignored, as every job a non-interactive shell starts in the background
+    does (`make test &`, nohup, CI runners): Python then installs no KeyboardInterrupt handler, so
+    `lidarpilot train` must install its own (and the loop must not lose the signal in pymunk's callbacks:
+    next test). The test waits for an explicit sign that the training loop runs (its first logged
+    episode) and only bounds each wait generously: nothing here is timed."""
     out = tmp_path / "int"
+    log = tmp_path / "train.log"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     cmd = [sys.executable, "-c", "import sys; from training.cli import train_command; "
            "sys.exit(train_command(sys.argv[1:]))", "--preset", "paper", "--steps", "10000000",
-           "--out", str(out), "--no-progress", "--set", "learning_starts=100", "--set", "buffer_size=2000"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+           "--out", str(out), "--no-progress", "--set", "learning_starts=100", "--set", "buffer_size=2000",
+           "--set", "max_episode_steps=20"]
+    with log.open("wb") as f:  # a file, not a pipe nobody reads while the child runs
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT,
+                                preexec_fn=_ignore_sigint)
     try:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:
-            ep = out / "episodes.csv"
-            if ep.exists() and len(ep.read_text().splitlines()) > 5:
-                break
+        ep, deadline = out / "episodes.csv", time.monotonic() + 450
+        while not (ep.exists() and len(ep.read_text().splitlines()) > 1):  # header + one episode
+            assert proc.poll() is None, f"train exited {proc.returncode} early:\n{log.read_text()[-2000:]}"
+            assert time.monotonic() < deadline, f"no episode logged yet:\n{log.read_text()[-2000:]}"
             time.sleep(0.2)
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
+        try:
+            proc.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"no exit within 120 s of SIGINT:\n{log.read_text()[-2000:]}")
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 130, err.decode()[-2000:]
+            proc.wait()
+    assert proc.returncode == 130, log.read_text()[-2000:]
     ck = load_checkpoint(out / "last.pt")
     assert 0 < ck["step"] < 10_000_000
     assert (out / "replay.pt").exists()
+
+
+@pytest.mark.timeout(300)
+def test_a_signal_inside_a_physics_callback_still_stops_the_run(tmp_path, monkeypatch):
+    """Most of a step is spent in pymunk, whose cffi callbacks print and drop any exception raised in
+    them: a KeyboardInterrupt raised there by Python's default SIGINT handler was lost and the run went
+    on (one cause of test_ctrl_c_saves_a_checkpoint's time-outs). The loop must stop all the same."""
+    import pymunk.contact_point_set as cps
+
+    original = cps.ContactPointSet._from_cp.__func__
+    calls = [0]
+
+    def from_cp(cls, points):  # called inside pymunk's shape-query callback, ~30 times per env step
+        calls[0] += 1
+        if calls[0] == 2_000:  # well inside the training loop
+            signal.raise_signal(signal.SIGINT)  # the handler runs here, inside the callback
+        return original(cls, points)
+
+    monkeypatch.setattr(cps.ContactPointSet, "_from_cp", classmethod(from_cp))
+    res = train(get_preset("paper", **TINY), "paper", 3_000, 0, tmp_path / "r", progress=False)
+    assert calls[0] >= 2_000 and res.interrupted and res.steps < 3_000
+    assert load_checkpoint(tmp_path / "r" / "last.pt")["step"] == res.steps
 
 
 def test_margin_loss_ranks_the_demonstrators_action_first_by_the_margin():
