@@ -1,7 +1,7 @@
 """The paper's deep Q-network and the DQN learner, CleanRL-style: everything on one page.
 
 Network (paper 3.2, Figure 2): 183 -> 124 -> 124 -> 5, ReLU, He-normal weights N(0, 2/fan_in) [11],
-zero biases. Learner (eq. 8 and 9 as paper-errata.md reads them):
+zero biases. Learner (eq. 8 and 9 as docs/paper.md reads them):
 
     y = r + gamma^k * (1 - terminated) * max_a' Q_target(s', a')        (k = n-step length, 1 in the paper)
     loss = mean (y - Q(s, a))^2            ('mse', eq. 9) or Huber

@@ -5,7 +5,7 @@ measured (optionally after an action latency), and the observation is built from
 `runtime.observation.build_observation`, the very function the robot daemon calls, with the pose at the
 revolution's completion and the goal.
 
-Task (paper eq. 7, paper-errata.md): +reward_goal when the robot comes within goal_radius_m of the goal
+Task (paper eq. 7, docs/paper.md): +reward_goal when the robot comes within goal_radius_m of the goal
 (the goal then respawns and the episode goes on), reward_collision on a collision (terminated),
 reward_closer when the step ends closer to the goal, reward_not_closer otherwise (reward_mode 'paper';
 'progress' pays reward_progress_per_m per metre gained instead); max_episode_steps truncates. With

@@ -1,8 +1,8 @@
 """Training presets: every hyperparameter in one documented dataclass per preset, "paper" first.
 
-Each field's docstring says where its value comes from: the paper (paper-dqn-rplidar-motion-planning.md),
-its errata (paper-errata.md, which wins where the two differ), or, where the paper is silent, the
-practice it cites or our own measurements (docs/training.md). A preset is a frozen dataclass; change a
+Each field's docstring says where its value comes from: the paper or its errata (docs/paper.md; the
+errata win where the two differ), or, where the paper is silent, the practice it cites or our own
+measurements (docs/training.md). A preset is a frozen dataclass; change a
 value with `dataclasses.replace(get_preset("paper"), learning_rate=3e-4)` or `--set learning_rate=3e-4`
 on the command line, and the checkpoint and the exported ONNX file record every value used.
 
@@ -27,7 +27,7 @@ __all__ = ["PaperPreset", "FastPreset", "RobustPreset", "DqfdPreset", "PRESETS",
 
 @dataclass(frozen=True)
 class PaperPreset:
-    """The paper's DQN (section 3.2 and 4) as paper-errata.md reads it."""
+    """The paper's DQN (section 3.2 and 4) as docs/paper.md reads it."""
 
     name: str = "paper"
     """Preset name, recorded in checkpoints and model files."""
@@ -233,11 +233,11 @@ class RobustPreset(FastPreset):
     dr_range_noise_scale: tuple[float, float] = (0.5, 2.0)
     """Noise between half and twice the lidar model's default (real units differ)."""
     dr_dropout_rate: tuple[float, float] = (0.2, 0.55)
-    """Dropout 20-55% (rplidar-real-data.md: 10-50% invalid indoors, 42-48% on the recorded A1)."""
+    """Dropout 20-55% (docs/rplidar.md: 10-50% invalid indoors, 42-48% on the recorded A1)."""
     dr_mount_yaw_error_deg: float = 3.0
     """A hand-mounted lidar is easily 2-3 degrees off."""
     dr_scan_rate_hz: tuple[float, float] = (5.5, 8.5)
-    """The A1's scan-rate range (rplidar-real-data.md: datasheet 5.5 Hz, measured 7.7-8.4)."""
+    """The A1's scan-rate range (docs/rplidar.md: datasheet 5.5 Hz, measured 7.7-8.4)."""
     dr_action_latency_ms: tuple[float, float] = (0.0, 40.0)
     """Compute + serial latency on the robot, up to 40 ms (latency budget of the runtime issue)."""
     dr_wheel_slip: float = 0.1

@@ -7,7 +7,7 @@ Ids are per direction (1 is BaseControl host->base, BasicSensorData base->host),
 table here is for one direction: :data:`FEEDBACK_TYPES` (what a base sends) and
 :data:`COMMAND_TYPES` (what a host sends).
 
-Facts from ``../shared/reference/kobuki.md`` and kobuki_core's packet headers; the code is ours.
+Facts from ``docs/kobuki.md`` and kobuki_core's packet headers; the code is ours.
 """
 
 from __future__ import annotations

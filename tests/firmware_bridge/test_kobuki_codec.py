@@ -54,7 +54,7 @@ def _frame_strategy(types: dict) -> st.SearchStrategy:
 
 
 def test_every_documented_sub_payload_has_a_codec():
-    # kobuki.md's tables (plus ControllerInfo, the answer to GetControllerGain)
+    # docs/kobuki.md's tables (plus ControllerInfo, the answer to GetControllerGain)
     assert {i: c.__name__ for i, c in COMMAND_TYPES.items()} == {
         1: "BaseControl", 3: "Sound", 4: "SoundSequence", 9: "RequestExtra", 12: "GeneralPurposeOutput",
         13: "SetControllerGain", 14: "GetControllerGain",
@@ -87,7 +87,7 @@ def test_sub_payload_round_trip(cls, data):
 
 
 def test_known_byte_layouts():
-    # little-endian fields, in the order of kobuki.md's tables
+    # little-endian fields, in the order of docs/kobuki.md's tables
     assert BaseControl(-300, 400).encode() == bytes([1, 4]) + struct.pack("<hh", -300, 400)
     b = BasicSensorData(0x1234, 1, 2, 4, 0xFFFE, 3, -5, 6, 7, 2, 167, 0)
     assert b.encode() == bytes([1, 15, 0x34, 0x12, 1, 2, 4, 0xFE, 0xFF, 3, 0, 0xFB, 6, 7, 2, 167, 0])
@@ -285,7 +285,7 @@ B = 0.230
 
 
 def _kobuki_core(v: float, w: float) -> tuple[int, int]:
-    """kobuki.md's formulas, written out independently, with kobuki_core's bound (truncate, saturate)."""
+    """docs/kobuki.md's formulas, written out independently, with kobuki_core's bound (truncate, saturate)."""
 
     def bound(x: float) -> int:
         return 32767 if x > 32767 else -32768 if x < -32768 else int(x)

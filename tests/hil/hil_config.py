@@ -10,7 +10,7 @@ MODEL = Path(os.environ.get("LIDARPILOT_HIL_MODEL", ROOT / "models" / "paper-roo
 SPEED = float(os.environ.get("LIDARPILOT_HIL_SPEED", "1"))
 JOBS = max(1, int(os.environ.get("LIDARPILOT_HIL_JOBS", "5")))
 GOAL_RADIUS_M = 0.2
-"""The paper preset's goal radius (paper-errata.md): a goal counts when the true pose is within it."""
+"""The paper preset's goal radius (docs/paper.md): a goal counts when the true pose is within it."""
 
 
 def tail(text: str, n: int = 25) -> str:
