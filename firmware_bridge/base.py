@@ -30,17 +30,6 @@ class BaseState:
     detail: dict = field(default_factory=dict)
     """Protocol-specific raw fields (bumper bits, ...), for logs."""
 
-    @property
-    def hazard(self) -> str | None:
-        """The first reason the base itself says it must not move, or None."""
-        if self.bumper:
-            return "bumper"
-        if self.cliff:
-            return "cliff"
-        if self.wheel_drop:
-            return "wheel_drop"
-        return None
-
 
 class BaseDriver(ABC):
     """A mobile base. Implementations own their I/O thread; every method here returns promptly."""

@@ -231,7 +231,10 @@ def test_a_reader_state_no_row_names_still_stops():
 def test_every_hazard_the_base_reports_is_a_row():
     for flag in ("bumper", "cliff", "wheel_drop"):
         st = BaseState(alive=True, **{flag: True})
-        assert sup().hazard(10.01, view(), revolution(), 1, st) == st.hazard
+        assert sup().hazard(10.01, view(), revolution(), 1, st) == flag
+    # two at once: the order of the table (bumper, cliff, wheel_drop) decides
+    both = BaseState(alive=True, cliff=True, wheel_drop=True)
+    assert sup().hazard(10.01, view(), revolution(), 1, both) == "cliff"
 
 
 def test_between_revolutions_only_the_rows_that_need_no_decision():
