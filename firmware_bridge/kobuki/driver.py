@@ -2,9 +2,10 @@
 
 Behaviour (docs/kobuki.md; the reference is kobuki_core's `Kobuki::spin`):
 
-- One I/O thread owns the port: it opens the device (a path, a pty, or any pyserial URL), reads the
-  50 Hz feedback stream, and answers EACH valid feedback frame with the current BaseControl
-  (lock-step). Nothing is written before the first frame after a connect.
+- The serial link (firmware_bridge/link.py, `SerialLink`) owns the port and the I/O thread: it opens the
+  device (a path, a pty, or any pyserial URL) and reads the 50 Hz feedback stream; this driver parses it
+  and answers EACH valid feedback frame with the current BaseControl (lock-step). Nothing is written before
+  the first frame after a connect.
 - `send_velocity` clamps to the configured limits, stores the command and also writes it at once
   (when the lock-step is running) so the runtime's latency is one write, not up to 20 ms; `stop`
   stores zero and writes a zero BaseControl immediately whenever the port is open.
@@ -12,7 +13,7 @@ Behaviour (docs/kobuki.md; the reference is kobuki_core's `Kobuki::spin`):
   the stored command is reset to zero: after contact comes back the base is sent zero until the user
   commands again, never a value from before the loss. A host-side `command_timeout_s` also zeroes a
   command the user stopped refreshing.
-- Link loss (EIO, a vanished device, any SerialException) closes the port; the thread retries with
+- Link loss (EIO, a vanished device, any SerialException) closes the port; the link retries with
   exponential back-off up to `reconnect_s`. The first frame after a reconnect bridges the gap within
   the coast bound (GAP_* below) or re-baselines the odometry, so the pose neither jumps nor loses the coast.
 - RequestExtra (hardware, firmware, unique id) goes out with the first answer after each connect and
@@ -24,12 +25,10 @@ Every public method is thread-safe and returns promptly (a write is bounded by `
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import threading
 import time
-from collections import deque
 from typing import Any
 
 import serial
@@ -54,6 +53,7 @@ from firmware_bridge.kobuki.diff_drive import (
     velocity_to_base_control,
     wheel_speeds,
 )
+from firmware_bridge.link import SerialLink, positive
 from firmware_bridge.odometry import HEADING_SOURCES, WheelOdometry, u16_delta
 
 __all__ = ["KobukiDriver"]
@@ -85,23 +85,11 @@ MAX_WHEEL_SPEED_M_S = 1.05
 """The fastest a Kobuki wheel turns (0.7 m/s plus 3 rad/s of spin): twice this, over the base's own
 timestamp delta, bounds a plausible encoder step; a frame beyond it is not integrated."""
 MAX_YAW_RATE_RAD_S = math.pi
-LINK_DAMAGE_WINDOW_S = 0.5
-LINK_DAMAGE_LIMIT = 2
-"""A link that delivered this many damaged frames (bad checksum, malformed) within the window is degraded:
-the frames that do pass its 8-bit XOR may be damaged too (1 in 256 passes by chance), so odometry and
-bumpers from it are not to be trusted. One isolated glitch is not enough; the state clears once the window
-holds fewer damaged frames again."""
 
 
 def _coast_bound_m(wheel_m_s: float) -> float:
     """The farthest a wheel turning at wheel_m_s can travel once the host is gone."""
     return GAP_SLACK_M + wheel_m_s * BASE_WATCHDOG_S + wheel_m_s**2 / (2.0 * GAP_BRAKE_M_S2)
-
-
-def _positive(name: str, value: float) -> float:
-    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a positive number, got {value!r}")
-    return float(value)
 
 
 class KobukiDriver(BaseDriver):
@@ -123,36 +111,40 @@ class KobukiDriver(BaseDriver):
         write_timeout_s: float = 0.05,
         logger: logging.Logger | None = None,
     ):
-        if not isinstance(device, str) or not device.strip():
-            raise ValueError(f"device must be a non-empty path or pyserial URL, got {device!r}")
-        try:
-            serial.serial_for_url(device, do_not_open=True)  # an unknown URL scheme fails here, opens nothing
-        except ValueError as e:
-            raise ValueError(f"kobuki device {device!r}: {e}") from None
+        self.log = logger or logging.getLogger("firmware_bridge.kobuki")
+        # the device, baudrate and link timeouts are checked by the link
+        self._link = SerialLink(
+            device,
+            on_bytes=self._on_bytes,
+            on_open=self._on_link_open,
+            on_lost=self._on_link_lost,
+            on_contact_lost=self._on_contact_lost,
+            name="kobuki",
+            baudrate=baudrate,
+            contact_timeout_s=contact_timeout_s,
+            reconnect_s=reconnect_s,
+            read_timeout_s=read_timeout_s,
+            write_timeout_s=write_timeout_s,
+            logger=self.log,
+        )
         if heading_source not in HEADING_SOURCES:
             raise ValueError(f"heading_source must be one of {HEADING_SOURCES}, got {heading_source!r}")
-        if not isinstance(baudrate, int) or baudrate <= 0:
-            raise ValueError(f"baudrate must be a positive int, got {baudrate!r}")
-        self.device = device
-        self.baudrate = baudrate
-        self.wheelbase_m = _positive("wheelbase_m", wheelbase_m)
-        self.max_v_m_s = _positive("max_v_m_s", max_v_m_s)
-        self.max_omega_rad_s = _positive("max_omega_rad_s", max_omega_rad_s)
-        self.contact_timeout_s = _positive("contact_timeout_s", contact_timeout_s)
-        self.reconnect_s = _positive("reconnect_s", reconnect_s)
+        link = self._link
+        self.device = link.device
+        self.baudrate = link.baudrate
+        self.wheelbase_m = positive("wheelbase_m", wheelbase_m)
+        self.max_v_m_s = positive("max_v_m_s", max_v_m_s)
+        self.max_omega_rad_s = positive("max_omega_rad_s", max_omega_rad_s)
+        self.contact_timeout_s = link.contact_timeout_s
+        self.reconnect_s = link.reconnect_s
         self.command_timeout_s = (
-            None if command_timeout_s is None else _positive("command_timeout_s", command_timeout_s)
+            None if command_timeout_s is None else positive("command_timeout_s", command_timeout_s)
         )
-        self.read_timeout_s = _positive("read_timeout_s", read_timeout_s)
-        self.write_timeout_s = _positive("write_timeout_s", write_timeout_s)
+        self.read_timeout_s = link.read_timeout_s
+        self.write_timeout_s = link.write_timeout_s
         self.heading_source = heading_source
-        self.log = logger or logging.getLogger("firmware_bridge.kobuki")
 
-        self._lock = threading.Lock()  # state below
-        self._write_lock = threading.Lock()  # port writes and port close
-        self._closing = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._port: serial.SerialBase | None = None
+        self._lock = link.lock  # state below (the link's lock: its callbacks run with it held)
         self._parser = FrameParser(only=DECODED_IDS)
         self._odom = WheelOdometry(wheelbase_m=self.wheelbase_m, ticks_per_m=TICKS_PER_M,
                                    heading_source=heading_source)
@@ -160,13 +152,6 @@ class KobukiDriver(BaseDriver):
         self._cmd = _ZERO
         self._cmd_v_omega = (0.0, 0.0)
         self._cmd_t: float | None = None
-        # link
-        self._connected = False
-        self._lockstep = False  # a frame arrived since this connect
-        self._contact = False  # the I/O thread's view of `alive`, for loss transitions
-        self._frames_since_connect = 0
-        self._t_last_frame: float | None = None
-        self._last_error: str | None = None
         # feedback
         self._basic: BasicSensorData | None = None
         self._inertia: Inertia | None = None
@@ -174,17 +159,11 @@ class KobukiDriver(BaseDriver):
         self._hardware: HardwareVersion | None = None
         self._udid: UniqueDeviceID | None = None
         self._fw_error: str | None = None
-        # counters
-        self.connects = 0
-        self.link_losses = 0
-        self.contact_losses = 0
-        self.damaged_frames = 0
+        # counters (the link's own: connects, link_losses, contact_losses, damaged_frames, writes)
         self.gaps_bridged = 0
         self.odometry_rebaselines = 0
         self.frames = 0
-        self.writes = 0
-        # link health and feedback gaps
-        self._damage_times: deque[float] = deque()
+        # feedback gaps
         self._gap = False
         self._gap_wheel_m_s = 0.0
         self._moving_wheel_m_s = 0.0
@@ -194,19 +173,11 @@ class KobukiDriver(BaseDriver):
     def start(self) -> None:
         """Start the I/O thread (idempotent). Opening happens on the thread, so a base that is not
         plugged in yet is not an error: it is retried with back-off."""
-        if self._thread is not None:
-            return
-        self._closing.clear()
-        self._thread = threading.Thread(target=self._run, name=f"kobuki:{self.device}", daemon=True)
-        self._thread.start()
+        self._link.start()
 
     def close(self) -> None:
         self.stop()
-        self._closing.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-        self._close_port()
+        self._link.close()
 
     def send_velocity(self, v_m_s: float, omega_rad_s: float) -> float | None:
         """Clamp to the limits, store, and write at once while the lock-step runs.
@@ -225,10 +196,11 @@ class KobukiDriver(BaseDriver):
             self._cmd_t = time.monotonic()
             if self._fw_error is not None:
                 cmd = _ZERO
-            port = self._port if self._lockstep else None
+            # the lock-step runs once a frame arrived since this connect
+            port = self._link.port if self._link.frames_since_open else None
         if port is None:
             return None
-        return self._write(port, encode_frame(cmd))
+        return self._link.write(port, encode_frame(cmd))
 
     def stop(self) -> float | None:
         """Store zero and write a zero BaseControl now (whenever the port is open)."""
@@ -236,10 +208,10 @@ class KobukiDriver(BaseDriver):
             self._cmd = _ZERO
             self._cmd_v_omega = (0.0, 0.0)
             self._cmd_t = time.monotonic()
-            port = self._port
+            port = self._link.port
         if port is None:
             return None
-        return self._write(port, _ZERO_FRAME)
+        return self._link.write(port, _ZERO_FRAME)
 
     def pose(self) -> tuple[float, float, float]:
         with self._lock:
@@ -247,15 +219,16 @@ class KobukiDriver(BaseDriver):
 
     def state(self) -> BaseState:
         now = time.monotonic()
+        link = self._link
         with self._lock:
-            alive = self._alive(now)
+            alive = link.alive(now)
             b = self._basic
             detail: dict[str, Any] = {
-                "connected": self._connected,
-                "connects": self.connects,
-                "link_losses": self.link_losses,
-                "contact_losses": self.contact_losses,
-                "damaged_frames": self.damaged_frames,
+                "connected": link.connected,
+                "connects": link.connects,
+                "link_losses": link.link_losses,
+                "contact_losses": link.contact_losses,
+                "damaged_frames": link.damaged_frames,
                 "gaps_bridged": self.gaps_bridged,
                 "odometry_rebaselines": self.odometry_rebaselines,
                 "frames": self.frames,
@@ -278,17 +251,17 @@ class KobukiDriver(BaseDriver):
                 detail["unique_id"] = str(self._udid)
             if self._fw_error is not None:
                 detail["error"] = self._fw_error
-            elif self._last_error is not None and not self._connected:
-                detail["error"] = self._last_error
+            elif link.last_error is not None and not link.connected:
+                detail["error"] = link.last_error
             return BaseState(
                 alive=alive,
-                link_degraded=self._degraded(now),
+                link_degraded=link.degraded(now),
                 bumper=bool(b and b.bumper),
                 cliff=bool(b and b.cliff),
                 wheel_drop=bool(b and b.wheel_drop),
                 battery_v=None if b is None else b.battery_v,
                 firmware=None if self._firmware is None else str(self._firmware),
-                t_last_frame_s=self._t_last_frame,
+                t_last_frame_s=link.t_last_frame,
                 detail=detail,
             )
 
@@ -296,15 +269,27 @@ class KobukiDriver(BaseDriver):
     @property
     def connected(self) -> bool:
         with self._lock:
-            return self._connected
+            return self._link.connected
 
     @property
     def command(self) -> BaseControl:
         """The BaseControl the lock-step sends now."""
         now = time.monotonic()
-        self._check_contact(now)
+        self._link.check_contact(now)
         with self._lock:
             return self._current_command(now)
+
+    # the link's counters, as the driver's own attributes
+    connects = property(lambda self: self._link.connects)
+    link_losses = property(lambda self: self._link.link_losses)
+    contact_losses = property(lambda self: self._link.contact_losses)
+    damaged_frames = property(lambda self: self._link.damaged_frames)
+    writes = property(lambda self: self._link.writes)
+
+    @property
+    def _thread(self) -> threading.Thread | None:
+        """The I/O thread (the link's), e.g. for a CPU-time benchmark."""
+        return self._link.thread
 
     def __enter__(self) -> KobukiDriver:
         self.start()
@@ -314,10 +299,6 @@ class KobukiDriver(BaseDriver):
         self.close()
 
     # -- internals (call with self._lock held where noted) ------------------------------------------
-    def _alive(self, now: float) -> bool:
-        t = self._t_last_frame
-        return self._connected and t is not None and now - t <= self.contact_timeout_s
-
     def _current_command(self, now: float) -> BaseControl:
         """Lock held. Zero when the firmware is incompatible or the user stopped refreshing."""
         if self._fw_error is not None:
@@ -333,104 +314,33 @@ class KobukiDriver(BaseDriver):
             self._cmd_v_omega = (0.0, 0.0)
         return self._cmd
 
-    def _write(self, port: serial.SerialBase, data: bytes) -> float | None:
-        with self._write_lock:
-            if port is not self._port:  # closed (link lost) since the caller looked
-                return None
-            try:
-                port.write(data)
-            except (serial.SerialException, OSError) as e:
-                # the reader notices a dead link by itself; a write timeout leaves it as it is
-                self.log.debug("kobuki: write failed: %s", e)
-                return None
-            t = time.monotonic()
-            self.writes += 1
-        return t
+    def _on_link_open(self, now: float) -> None:
+        """Lock held (the link calls it). The port was (re)opened."""
+        self._cmd = _ZERO  # nothing from before the connect survives it
+        self._cmd_v_omega = (0.0, 0.0)
+        self._start_gap(now)  # the first frame bridges the gap (or re-baselines)
+        self._parser.reset()
 
-    def _open_port(self) -> bool:
-        try:
-            port = serial.serial_for_url(
-                self.device,
-                do_not_open=True,
-                baudrate=self.baudrate,
-                timeout=self.read_timeout_s,
-                write_timeout=self.write_timeout_s,
-            )
-            port.open()  # pyserial tolerates ENOTTY/EINVAL on a pty's modem lines; flushes stale input
-        except (serial.SerialException, OSError, ValueError) as e:
-            msg = f"cannot open {self.device}: {e}"
-            if msg != self._last_error:
-                self.log.info("kobuki: %s (retrying)", msg)
-            self._last_error = msg
-            return False
-        with self._write_lock:
-            self._port = port
-        with self._lock:
-            self._connected = True
-            self._lockstep = False
-            self._frames_since_connect = 0
-            self._cmd = _ZERO  # nothing from before the connect survives it
+    def _on_link_lost(self, now: float) -> None:
+        """Lock held (the link calls it). The port failed and was closed."""
+        self._start_gap(now)
+        self._cmd = _ZERO
+        self._cmd_v_omega = (0.0, 0.0)
+
+    def _on_contact_lost(self, now: float, t_loss: float) -> None:
+        """Lock held (the link calls it). No valid frame since t_loss - contact_timeout_s."""
+        self._start_gap(now)
+        if self._cmd_t is None or self._cmd_t <= t_loss:
+            self._cmd = _ZERO  # never resume a command from before the loss
             self._cmd_v_omega = (0.0, 0.0)
-            self._start_gap(time.monotonic())  # the first frame bridges the gap (or re-baselines)
-            self._parser.reset()
-            self.connects += 1
-            self._last_error = None
-        self.log.info("kobuki: connected to %s", self.device)
-        return True
 
-    def _close_port(self) -> None:
-        with self._write_lock:
-            port, self._port = self._port, None
-            if port is not None:
-                with contextlib.suppress(serial.SerialException, OSError):
-                    port.close()
-        with self._lock:
-            self._connected = False
-            self._lockstep = False
-
-    def _link_lost(self, why: str) -> None:
-        self._close_port()
-        with self._lock:
-            self.link_losses += 1
-            self._contact = False
-            self._start_gap(time.monotonic())
-            self._cmd = _ZERO
-            self._cmd_v_omega = (0.0, 0.0)
-            self._last_error = f"link lost: {why}"
-        self.log.warning("kobuki: link to %s lost (%s); reconnecting", self.device, why)
-
-    def _run(self) -> None:
-        backoff_min = min(0.05, self.reconnect_s)
-        backoff = backoff_min
-        while not self._closing.is_set():
-            port = self._port
-            if port is None:
-                if not self._open_port():
-                    self._closing.wait(backoff)
-                    backoff = min(2.0 * backoff, self.reconnect_s)
-                    continue
-                backoff = backoff_min
-                port = self._port
-                assert port is not None
-            try:
-                data = port.read(1)  # blocks up to read_timeout_s
-                if data:
-                    waiting = port.in_waiting
-                    if waiting > 0:
-                        data += port.read(waiting)
-            except (serial.SerialException, OSError) as e:
-                self._link_lost(str(e))
-                continue
-            now = time.monotonic()
-            if data:
-                st = self._parser.stats
-                damaged_before = st.bad_checksums + st.malformed_frames
-                for frame in self._parser.feed(data):
-                    self._on_frame(port, frame, now)
-                damaged = st.bad_checksums + st.malformed_frames - damaged_before
-                if damaged:
-                    self._note_damage(now, damaged)
-            self._check_contact(now)
+    def _on_bytes(self, port: serial.SerialBase, data: bytes, now: float) -> int:
+        """The I/O thread's bytes: each valid frame is answered; returns how many frames were damaged."""
+        st = self._parser.stats
+        damaged_before = st.bad_checksums + st.malformed_frames
+        for frame in self._parser.feed(data):
+            self._on_frame(port, frame, now)
+        return st.bad_checksums + st.malformed_frames - damaged_before
 
     def _start_gap(self, now: float) -> None:
         """Lock held. Feedback stopped: remember how fast the wheels may still have been turning."""
@@ -438,34 +348,6 @@ class KobukiDriver(BaseDriver):
         wheel = self._moving_wheel_m_s if recent else 0.0
         self._gap_wheel_m_s = max(self._gap_wheel_m_s, wheel) if self._gap else wheel
         self._gap = True
-
-    def _note_damage(self, now: float, frames: int) -> None:
-        with self._lock:
-            self._damage_times.extend([now] * min(frames, LINK_DAMAGE_LIMIT))
-            self.damaged_frames += frames
-
-    def _degraded(self, now: float) -> bool:
-        """Lock held. At least LINK_DAMAGE_LIMIT damaged frames within the last LINK_DAMAGE_WINDOW_S."""
-        d = self._damage_times
-        while d and now - d[0] > LINK_DAMAGE_WINDOW_S:
-            d.popleft()
-        return len(d) >= LINK_DAMAGE_LIMIT
-
-    def _check_contact(self, now: float) -> None:
-        with self._lock:
-            if self._contact and not self._alive(now):
-                self._contact = False
-                self.contact_losses += 1
-                self._start_gap(now)
-                t_loss = (self._t_last_frame or now) + self.contact_timeout_s
-                if self._cmd_t is None or self._cmd_t <= t_loss:
-                    self._cmd = _ZERO  # never resume a command from before the loss
-                    self._cmd_v_omega = (0.0, 0.0)
-                lost = True
-            else:
-                lost = False
-        if lost:
-            self.log.warning("kobuki: no feedback for %.2f s: contact lost", self.contact_timeout_s)
 
     def _on_frame(self, port: serial.SerialBase, frame: Frame, now: float) -> None:
         basic = inertia = None
@@ -483,8 +365,9 @@ class KobukiDriver(BaseDriver):
             elif t is UniqueDeviceID:
                 udid = p
         out = []
+        link = self._link
         with self._lock:
-            if self._t_last_frame is not None and now - self._t_last_frame > REBASELINE_GAP_S:
+            if link.t_last_frame is not None and now - link.t_last_frame > REBASELINE_GAP_S:
                 self._start_gap(now)
             if basic is not None:
                 last = self._basic
@@ -525,18 +408,14 @@ class KobukiDriver(BaseDriver):
                 else:
                     self._fw_error = None
             self.frames += 1
-            self._frames_since_connect += 1
-            self._t_last_frame = now
-            self._contact = True
-            self._lockstep = True
+            link.heard(now)  # contact; the lock-step runs
             out.append(encode_frame(self._current_command(now)))
             fw_error = self._fw_error if fw is not None else None
-            if self._frames_since_connect % REQUEST_EXTRA_EVERY == 1 and (
-                self._firmware is None or self._frames_since_connect == 1
-            ):
+            n = link.frames_since_open
+            if n % REQUEST_EXTRA_EVERY == 1 and (self._firmware is None or n == 1):
                 out.append(_REQUEST_EXTRA_FRAME)
         if fw_error:
             self.log.error("kobuki: %s", fw_error)
         elif fw is not None:
             self.log.info("kobuki: firmware %s, hardware %s", fw, hw or self._hardware)
-        self._write(port, b"".join(out))
+        link.write(port, b"".join(out))
