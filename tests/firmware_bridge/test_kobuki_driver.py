@@ -36,18 +36,9 @@ from sim.body.simulation import Simulation
 from sim.devices.faults import parse_fault
 from sim.devices.kobuki_emulator import KobukiEmulator
 from sim.world.world import World
+from tests.firmware_bridge.waits import wait_until
 
 EMPTY = World(10.0, 10.0, name="empty")
-
-
-def wait_until(pred, timeout_s: float = 10.0) -> bool:
-    """Poll pred (a guard against hangs, not a timing assertion)."""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.003)
-    return bool(pred())
 
 
 # -- odometry (no I/O) ---------------------------------------------------------------------------------

@@ -16,15 +16,7 @@ import tty
 import pytest
 
 from firmware_bridge.link import LINK_DAMAGE_LIMIT, LINK_DAMAGE_WINDOW_S, SerialLink
-
-
-def wait_until(pred, timeout_s: float = 10.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.003)
-    return bool(pred())
+from tests.firmware_bridge.waits import wait_until
 
 
 class Pty:
