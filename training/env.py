@@ -28,7 +28,7 @@ import numpy as np
 from gymnasium import spaces
 
 from runtime.contract import ActionTable, ObservationSpec, PolicyContract
-from runtime.lidar.profiles import get_profile as get_lidar_preset
+from runtime.lidar.profiles import get_profile
 from runtime.lidar.revolution import Revolution
 from runtime.observation import build_observation, goal_features, observation_bounds
 from sim.body.simulation import Simulation
@@ -55,7 +55,7 @@ TRAIN_EVAL_ARENA_SEED_BASE = 2**41
 
 def contract_from_preset(preset: PaperPreset) -> PolicyContract:
     """The observation/action contract a policy trained with this preset runs under."""
-    lidar = get_lidar_preset(preset.lidar_model)
+    lidar = get_profile(preset.lidar_model)
     lo, hi = lidar.scan_rate_range_hz
     return PolicyContract(
         observation=ObservationSpec(max_range_m=preset.max_range_m, min_range_m=lidar.min_range_m),

@@ -1,7 +1,7 @@
 """`lidarpilot bench emulator`: the sample rate the RPLidar emulator holds, measured through the real driver.
 
 Starts `lidarpilot emulate` as its own process (as the HIL tests and the demo do), reads samples through
-rplidar 0.9.5's iter_measures for a few seconds of wall time, and prints samples/s against the preset's
+rplidar 0.9.5's iter_measures for a few seconds of wall time, and prints samples/s against the profile's
 nominal rate x speed, plus the emulator process's CPU share (user + system time from its rusage).
 """
 
@@ -34,10 +34,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-base", action="store_true", help="emulate the lidar only")
     args = ap.parse_args(argv)
 
-    from runtime.lidar.profiles import get_profile as get_preset
+    from runtime.lidar.profiles import get_profile
     from sim.devices.rplidar_emulator import PtyRPLidar
 
-    preset = get_preset(args.lidar_model)
+    profile = get_profile(args.lidar_model)
     cmd = [sys.executable, "-m", "sim.devices.cli", "--world", "paper", "--pose", "-1.4,-1.4,0.785", "--seed", "0",
            "--speed", f"{args.speed:g}", "--lidar-model", args.lidar_model]
     base = not args.no_base
@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         proc.returncode = os.waitstatus_to_exitcode(status)
     wall = time.monotonic() - t_start
     rate = n / span
-    nominal = preset.sample_rate_hz * args.speed
+    nominal = profile.sample_rate_hz * args.speed
     cpu = usage.ru_utime + usage.ru_stime
     what = "lidar + base" if base else "lidar only"
     print(f"emulator {args.lidar_model} at speed {args.speed:g} ({what}): {rate:.1f} samples/s held through "

@@ -25,17 +25,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from runtime.lidar.profiles import PROFILES, LidarProfile, get_profile
+from runtime.lidar.profiles import PROFILES, LidarProfile
 from sim.world.raycast import cast_rays_xy
 from sim.world.world import World
 
-__all__ = ["LidarOptions", "LidarModel", "LidarSamples", "LidarPreset", "PRESETS", "get_preset"]
-
-
-LidarPreset = LidarProfile
-"""The old names of the device profiles (runtime/lidar/profiles.py), for callers not yet moved."""
-PRESETS = PROFILES
-get_preset = get_profile
+__all__ = ["LidarOptions", "LidarModel", "LidarSamples"]
 
 
 @dataclass(frozen=True)

@@ -6,9 +6,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from runtime.lidar.profiles import EXPRESS, PROFILES, STANDARD, LidarProfile, ScanMode
+from runtime.lidar.profiles import EXPRESS, PROFILES, STANDARD, LidarProfile, ScanMode, get_profile
 from sim.body.simulation import Simulation
-from sim.lidar import model
 from sim.lidar.model import LidarOptions
 from sim.lidar.stats import revolution_stats
 from sim.world.world import paper_world, random_world
@@ -123,14 +122,13 @@ def test_same_seed_same_samples():
         np.testing.assert_array_equal(ra.distance_mm, rb.distance_mm)
 
 
-def test_device_profiles_under_their_old_names_too():
-    assert model.get_preset("A2M8") is PROFILES["A2M8"] and model.PRESETS is PROFILES
-    assert model.LidarPreset is LidarProfile
+def test_device_profiles_and_their_scan_modes():
+    assert get_profile("A2M8") is PROFILES["A2M8"] and isinstance(PROFILES["A1M8"], LidarProfile)
     a1 = PROFILES["A1M8"]
     assert a1.sample_rate_hz == 2000.0 and a1.scan_mode(EXPRESS).sample_rate_hz == 4000.0
     assert a1.scan_mode("Boost") is None
     with pytest.raises(ValueError, match="unknown lidar model 'A9'"):
-        model.get_preset("A9")
+        get_profile("A9")
     with pytest.raises(ValueError, match="must start with 'Standard'"):
         dataclasses.replace(a1, scan_modes=(ScanMode(EXPRESS, 4000.0),))
     with pytest.raises(ValueError, match="distinct"):
