@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import importlib
 from typing import Any
 
 from firmware_bridge.base import BaseDriver
 
-PROTOCOLS = ("kobuki",)
+BASES = {
+    "kobuki": "firmware_bridge.kobuki.driver:KobukiDriver",
+}
+"""Protocol name -> "module:Class" of its `BaseDriver`, imported only when that protocol is opened (a driver
+pulls in pyserial). A new base is one line here; its module lives under firmware_bridge/."""
+PROTOCOLS = tuple(BASES)
 
 
 class BaseSpecError(ValueError):
@@ -30,9 +36,15 @@ def open_base(spec: str, *, start: bool = True, **options: Any) -> BaseDriver:
                             f"(known: {', '.join(PROTOCOLS)})")
     if not device.strip():
         raise BaseSpecError(f"--base {spec!r}: no device after '{protocol}:'")
-    from firmware_bridge.kobuki.driver import KobukiDriver
-
-    driver = KobukiDriver(device, **options)
+    driver = driver_class(protocol)(device, **options)
     if start:
         driver.start()
     return driver
+
+
+def driver_class(protocol: str) -> type[BaseDriver]:
+    """The `BaseDriver` class registered for `protocol` in BASES (imported now)."""
+    module, _, name = BASES[protocol].partition(":")
+    if module.split(".")[0] != "firmware_bridge":  # the robot's code loads only its own package
+        raise ImportError(f"base {protocol!r}: {module!r} is outside firmware_bridge")
+    return getattr(importlib.import_module(module), name)
