@@ -36,7 +36,7 @@ from sim.body.simulation import Simulation
 from sim.devices.faults import parse_fault
 from sim.devices.kobuki_emulator import KobukiEmulator
 from sim.world.world import World
-from tests.firmware_bridge.waits import wait_until
+from tests.waits import wait_until
 
 EMPTY = World(10.0, 10.0, name="empty")
 

@@ -16,7 +16,7 @@ import tty
 import pytest
 
 from firmware_bridge.link import LINK_DAMAGE_LIMIT, LINK_DAMAGE_WINDOW_S, SerialLink
-from tests.firmware_bridge.waits import wait_until
+from tests.waits import wait_until
 
 
 class Pty:

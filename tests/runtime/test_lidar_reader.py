@@ -41,6 +41,7 @@ from sim.devices.faults import parse_fault
 from sim.devices.rplidar_emulator import HEALTH_ERROR_CODE, HEALTH_WARNING_CODE, RPLidarEmulator
 from sim.lidar.model import LidarSamples
 from sim.world.world import World, load_world
+from tests import waits
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -294,11 +295,7 @@ def reader_on_emulator(faults=(), *, speed=1.0, options=None, seed=5, world=None
 
 
 def wait_until(cond, timeout_s=15.0, what="condition"):
-    end = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > end:
-            raise AssertionError(f"{what} not reached within {timeout_s} s")
-        time.sleep(0.01)
+    return waits.wait_until(cond, timeout_s, what, poll_s=0.01)
 
 
 def test_revolutions_are_exactly_the_samples_the_emulator_sent():

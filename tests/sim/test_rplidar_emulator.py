@@ -29,6 +29,7 @@ from sim.devices.faults import parse_fault
 from sim.devices.rplidar_emulator import HEALTH_ERROR_CODE, HEALTH_WARNING_CODE, PtyRPLidar, RPLidarEmulator
 from sim.lidar.model import LidarSamples
 from sim.world.world import load_world
+from tests.waits import wait_until
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -55,12 +56,6 @@ def emulator(faults=(), *, seed=7, speed=SPEED, timeout_s=1.0):
         emu.close()
 
 
-def wait_until(cond, timeout_s=10.0):
-    end = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > end:
-            raise AssertionError("condition not reached in time")
-        time.sleep(0.002)
 
 
 def wait_emulated(emu, t_s):
