@@ -339,13 +339,25 @@ def _as_bool(key: str, value: Any) -> bool:
 
 
 def _coerce(default_obj: PaperPreset, key: str, value: Any) -> Any:
-    """Convert lists to tuples, ints to floats and true/false text to bools where the field's default says so."""
+    """The value for field `key`, of the type its default has: lists become tuples, ints floats, true/false text
+    bools; anything else (text for a number, a number for text, a float for a count) is an error naming the
+    field, so `--set learning_rate=fast` fails at once instead of deep inside training."""
     default = getattr(default_obj, key)
     if isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"preset.{key} must be a list, got {value!r}")
         return tuple(value)
     if isinstance(default, bool):
         return _as_bool(key, value)
-    if isinstance(default, float) and isinstance(value, int):
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"preset.{key} must be an integer, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"preset.{key} must be a number, got {value!r}")
         return float(value)
+    if isinstance(default, str) and not isinstance(value, str):
+        raise ValueError(f"preset.{key} must be text, got {value!r}")
     return value
 

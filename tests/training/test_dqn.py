@@ -362,3 +362,14 @@ def test_set_rejects_a_malformed_boolean_naming_the_field(capsys):
     with pytest.raises(SystemExit) as e:
         train_command(["--preset", "fast", "--out", "unused", "--set", "double_dqn=maybe"])
     assert e.value.code == 2 and "double_dqn" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("override, field", [("learning_rate=fast", "learning_rate"), ("batch_size=3.5", "batch_size"),
+                                             ("batch_size=true", "batch_size"), ("hidden_sizes=64", "hidden_sizes"),
+                                             ("learning_rate=True", "learning_rate")])
+def test_set_rejects_a_value_of_the_wrong_type_naming_the_field(override, field):
+    from training.presets import parse_override
+
+    with pytest.raises(ValueError, match=f"preset.{field} must be"):
+        get_preset("fast", **dict([parse_override(override)]))
+    assert get_preset("fast", **dict([parse_override("learning_rate=1")])).learning_rate == 1.0  # an int is a number
