@@ -7,8 +7,9 @@ sleeps on an event the reader sets when it publishes a revolution or changes sta
 ends when the newest revolution would turn stale, so a stop goes out at once when data stops coming.
 
 Latency of a decision = time the base driver reports its command bytes written - arrival time of the
-sample that completed the revolution (both time.monotonic()). Every decision's latency is kept for the
-report; the supervisor counts overruns of the budget.
+sample that completed the revolution (both time.monotonic()). Every decision's latency and each stage's go
+into fixed histograms (runtime/latency.py: the same few kB after a month as after a minute) for the report;
+the supervisor counts overruns of the budget.
 
 Exit codes: 0 normal (signal, --exit-on-goal, --max-decisions), 3 a device did not come up within
 startup_timeout_s, 1 an unexpected error. A report is written on every exit (docs/runtime.md "Report").
@@ -24,7 +25,6 @@ import os
 import resource
 import threading
 import time
-from array import array
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from itertools import islice
@@ -34,6 +34,7 @@ import numpy as np
 
 from firmware_bridge.base import BaseDriver, BaseState
 from runtime.config import DaemonConfig
+from runtime.latency import LatencyHistogram
 from runtime.lidar.reader import LidarReader
 from runtime.observation import build_observation
 from runtime.policy import NonFiniteOutput, PolicyLike
@@ -79,19 +80,13 @@ def process_age_s() -> float:
 _IMPORT_T = time.monotonic()
 
 
-def latency_summary(latencies_ms) -> dict[str, float | int | None]:
-    a = np.asarray(latencies_ms, dtype=np.float64)
-    if a.size == 0:
-        return {"n": 0, "p50": None, "p90": None, "p99": None, "max": None, "mean": None}
-    p50, p90, p99 = np.percentile(a, [50, 90, 99])
-    return {
-        "n": int(a.size),
-        "p50": round(float(p50), 4),
-        "p90": round(float(p90), 4),
-        "p99": round(float(p99), 4),
-        "max": round(float(a.max()), 4),
-        "mean": round(float(a.mean()), 4),
-    }
+def latency_summary(latencies_ms: LatencyHistogram | Iterable[float]) -> dict[str, float | int | None]:
+    """{n, p50, p90, p99, max, mean} in ms of a LatencyHistogram (or of raw values, counted into one)."""
+    if not isinstance(latencies_ms, LatencyHistogram):
+        h = LatencyHistogram()
+        h.extend(latencies_ms)
+        latencies_ms = h
+    return latencies_ms.summary()
 
 
 class Daemon:
@@ -131,8 +126,11 @@ class Daemon:
         self.decisions = 0
         self.commands_sent = 0
         self.unsent = 0
-        self.latencies_ms = array("d")
-        self._stages = {k: array("d") for k in STAGES}
+        self.latency = LatencyHistogram()
+        """Decision latencies (ms): a fixed histogram, not a list (bounded memory in a long run)."""
+        self._stages = {k: LatencyHistogram() for k in STAGES}
+        self._policy_fault_logged = False
+        """A policy fault is logged once per episode (until a finite output), counted every time."""
         self.faults: Counter[str] = Counter()
         self.exit_code: int | None = None
         self.exit_reason = ""
@@ -299,9 +297,15 @@ class Daemon:
             if q is not None and len(q) > 1:  # the network's ranking, for the shield; ranked only if asked
                 alternatives = self._ranked_alternatives(q, action)
         except NonFiniteOutput as e:
-            log.error("policy fault: %s", e)
+            if not self._policy_fault_logged:
+                log.error("policy fault: %s (stopping; logged once until the output is finite again)", e)
+                self._policy_fault_logged = True
             self.faults["policy_nonfinite"] += 1
             action, q, proposed = None, None, None
+        else:
+            if self._policy_fault_logged:
+                log.info("policy output finite again")
+                self._policy_fault_logged = False
         t_policy = self._clock()
         base_state = base.state()
         self._track_base(base_state)
@@ -316,11 +320,11 @@ class Daemon:
         latency_ms = None
         if t_written is not None:
             latency_ms = (t_written - rev.t_complete_s) * 1000.0
-            self.latencies_ms.append(latency_ms)
+            self.latency.add(latency_ms)
             for k, dt in zip(STAGES, (upd.t_published_s - rev.t_complete_s, t_wake - upd.t_published_s,
                                       t_obs - t_wake, t_policy - t_obs, t_verdict - t_policy,
                                       t_written - t_verdict)):
-                self._stages[k].append(dt * 1000.0)
+                self._stages[k].add(dt * 1000.0)
             self.commands_sent += 1
             if self.first_command_t is None:
                 self.first_command_t = t_written
@@ -420,8 +424,8 @@ class Daemon:
             "decisions": self.decisions,
             "commands_sent": self.commands_sent,
             "unsent_commands": self.unsent,
-            "latency_ms": latency_summary(self.latencies_ms),
-            "latency_breakdown_ms": {k: latency_summary(v) for k, v in self._stages.items()},
+            "latency_ms": self.latency.summary(),
+            "latency_breakdown_ms": {k: v.summary() for k, v in self._stages.items()},
             "budget_ms": self.cfg.supervisor.latency_budget_ms,
             "budget_overruns": sup.budget_overruns,
             "stops_by_reason": dict(sup.stops_by_reason),

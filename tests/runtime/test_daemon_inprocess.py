@@ -8,7 +8,9 @@ one pass at a time with Daemon.step(). The policy is the real onnxruntime Policy
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
+import tracemalloc
 from collections import Counter
 
 import numpy as np
@@ -410,3 +412,45 @@ def test_run_stops_after_max_decisions(goal_model):
     assert rep["exit_reason"] == "max_decisions: 4 decisions made" and rep["decisions"] == 4
     assert [c[0] for c in r.base.commands] == ["stop"] + ["velocity"] * 4 + ["stop"]
     assert rep["latency_ms"]["n"] == 4 and rep["stops_by_reason"] == {}
+
+
+def test_a_nan_model_logs_its_fault_once_counts_every_one_and_never_drives(tmp_path, caplog):
+    r = Rig(make_mlp_model(tmp_path / "nan.onnx", nan_weights=True)).start()
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="lidarpilot"):
+        cmds = [r.decide() for _ in range(50)]
+    assert all(c[0] == "stop" and c[1:3] == (0.0, 0.0) for c in cmds)
+    errors = [rec for rec in caplog.records if rec.levelno >= logging.ERROR]
+    assert len(errors) == 1 and "policy fault" in errors[0].getMessage(), [e.getMessage() for e in errors]
+    rep = r.report()
+    assert rep["faults_by_kind"] == {"policy_nonfinite": 50} and rep["stops_by_reason"] == {"policy_fault": 1}
+
+
+def test_a_policy_fault_after_finite_output_is_logged_again(rig, caplog):
+    with caplog.at_level(logging.INFO, logger="lidarpilot"):
+        for broken in (True, True, True, False, True, True):
+            rig.policy.broken = broken
+            rig.decide()
+    errors = [rec for rec in caplog.records if rec.levelno >= logging.ERROR]
+    assert len(errors) == 2 and all("policy fault" in e.getMessage() for e in errors)
+    assert rig.report()["faults_by_kind"] == {"policy_nonfinite": 5}
+
+
+def test_latency_state_does_not_grow_with_decisions(rig):
+    """A long run holds flat memory: what the daemon keeps per decision (latencies, stages, counters) is a
+    fixed summary, not a list that grows."""
+    for _ in range(20):
+        rig.decide()
+    watched = ("daemon.py", "latency.py", "supervisor.py", "stops.py", "observation.py")
+    tracemalloc.start()
+    try:
+        before = tracemalloc.take_snapshot()
+        for _ in range(400):
+            rig.decide()
+        after = tracemalloc.take_snapshot()
+    finally:
+        tracemalloc.stop()
+    kept = {s.traceback[0].filename: s.size_diff for s in after.compare_to(before, "filename")
+            if s.traceback[0].filename.endswith(watched) and s.size_diff > 0}
+    assert sum(kept.values()) < 2048, f"bytes kept after 400 more decisions: {kept}"
+    assert rig.report()["latency_ms"]["n"] == 420
