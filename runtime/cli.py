@@ -247,7 +247,7 @@ def run_command(argv: list[str]) -> int:
     from runtime.policy import Policy, PolicyError
 
     try:
-        policy = Policy.load(cfg.model, cfg.lidar)
+        policy = Policy.load(cfg.model, cfg.lidar, supervisor=cfg.supervisor)
     except PolicyError as e:
         return _fail(str(e), cfg)
     return execute_run(cfg, policy)

@@ -16,12 +16,19 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
 CONTRACT_VERSION = 1
 
 EMPTY_BIN_RULES = ("nearest", "max")
+MAX_BINS = 100_000
+"""Most range bins a contract may ask for (the paper uses 181; no lidar gives more samples a revolution)."""
+MAX_QUALITY = 255
+"""RPLidar quality values fit a byte (6 bits in the legacy scan); a higher min_quality would refuse every sample."""
+MAX_ACTIONS = 4096
+"""Longest action table a contract may carry (the paper's has 5)."""
 
 
 class ContractError(ValueError):
@@ -56,8 +63,10 @@ class ObservationSpec:
     """Goal distance normalisation: the feature is min(distance / this, 1)."""
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.n_bins, int) and self.n_bins >= 2):
-            raise ContractError(f"observation.n_bins must be an integer >= 2, got {self.n_bins!r}")
+        _set(self, "n_bins", _integer(self.n_bins, "observation.n_bins", 2, MAX_BINS))
+        for name in ("fov_deg", "mount_yaw_deg", "min_range_m", "max_range_m", "max_goal_distance_m"):
+            _set(self, name, _real(getattr(self, name), f"observation.{name}"))
+        _set(self, "min_quality", _integer(self.min_quality, "observation.min_quality", 0, MAX_QUALITY))
         if not (0.0 < self.fov_deg <= 360.0):
             raise ContractError(f"observation.fov_deg must be in (0, 360], got {self.fov_deg!r}")
         if not (0.0 <= self.min_range_m < self.max_range_m):
@@ -65,7 +74,7 @@ class ObservationSpec:
                 f"observation.min_range_m/max_range_m must satisfy 0 <= min < max, "
                 f"got {self.min_range_m!r}, {self.max_range_m!r}"
             )
-        if self.empty_bin_rule not in EMPTY_BIN_RULES:
+        if not (isinstance(self.empty_bin_rule, str) and self.empty_bin_rule in EMPTY_BIN_RULES):
             raise ContractError(
                 f"observation.empty_bin_rule must be one of {EMPTY_BIN_RULES}, got {self.empty_bin_rule!r}"
             )
@@ -111,12 +120,13 @@ class ActionTable:
     omega_rad_s: tuple[float, ...] = (1.5, 0.75, 0.0, -0.75, -1.5)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "v_m_s", tuple(float(v) for v in self.v_m_s))
-        object.__setattr__(self, "omega_rad_s", tuple(float(w) for w in self.omega_rad_s))
+        _set(self, "v_m_s", _reals(self.v_m_s, "actions.v_m_s"))
+        _set(self, "omega_rad_s", _reals(self.omega_rad_s, "actions.omega_rad_s"))
         if len(self.v_m_s) != len(self.omega_rad_s) or not self.v_m_s:
-            raise ContractError("actions.v_m_s and actions.omega_rad_s must be non-empty and of equal length")
-        if not all(math.isfinite(x) for x in self.v_m_s + self.omega_rad_s):
-            raise ContractError("actions: every velocity must be finite")
+            raise ContractError(
+                f"actions.v_m_s and actions.omega_rad_s must be non-empty and of equal length, got "
+                f"{len(self.v_m_s)} and {len(self.omega_rad_s)}"
+            )
 
     @property
     def n(self) -> int:
@@ -147,6 +157,19 @@ class PolicyContract:
     goal_radius_m: float = 0.2
     """Distance at which a goal counts as reached (paper preset, see docs/paper.md)."""
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.observation, ObservationSpec):
+            raise ContractError(f"observation must be an ObservationSpec, got {type(self.observation).__name__}")
+        if not isinstance(self.actions, ActionTable):
+            raise ContractError(f"actions must be an ActionTable, got {type(self.actions).__name__}")
+        for name in ("decision_rate_hz", "goal_radius_m"):
+            value = _real(getattr(self, name), name, finite=False)
+            if not (math.isfinite(value) and value > 0):
+                raise ContractError(f"{name} must be a finite number > 0, got {value!r}")
+            _set(self, name, value)
+        if not (isinstance(self.lidar_model, str) and self.lidar_model):
+            raise ContractError(f"lidar_model must be a non-empty string, got {self.lidar_model!r}")
+
     def to_metadata(self, extra: dict[str, Any] | None = None) -> dict[str, str]:
         """ONNX `metadata_props` entries (string -> string). `extra` adds JSON-encoded keys."""
         md = {
@@ -163,7 +186,12 @@ class PolicyContract:
 
     @classmethod
     def from_metadata(cls, md: dict[str, str]) -> PolicyContract:
-        """Parse the contract from metadata; raises ContractError naming the missing or bad key."""
+        """Parse the contract from metadata; raises ContractError naming the missing or bad key.
+
+        Every value is type-checked (a string where a list of numbers belongs is refused, never iterated
+        into characters); the documentation-only keys of the observation entry are ignored."""
+        if not isinstance(md, dict):
+            raise ContractError(f"model metadata must be an object, got {type(md).__name__}")
         required = [
             "lidarpilot.contract_version",
             "lidarpilot.observation",
@@ -179,22 +207,12 @@ class PolicyContract:
             raise ContractError(
                 f"lidarpilot.contract_version is {version!r}; this runtime reads version {CONTRACT_VERSION}"
             )
-        try:
-            obs = json.loads(md["lidarpilot.observation"])
-            act = json.loads(md["lidarpilot.actions"])
-        except json.JSONDecodeError as e:
-            raise ContractError(f"model metadata: contract entry is not valid JSON: {e}") from None
-        try:
-            rate = float(md["lidarpilot.decision_rate_hz"])
-            goal_radius = float(md.get("lidarpilot.goal_radius_m", "0.2"))
-        except ValueError:
-            raise ContractError("lidarpilot.decision_rate_hz / goal_radius_m must be numbers") from None
         return cls(
-            observation=ObservationSpec.from_dict(obs),
-            actions=ActionTable.from_dict(act),
-            decision_rate_hz=rate,
+            observation=ObservationSpec.from_dict(_json_entry(md, "lidarpilot.observation")),
+            actions=ActionTable.from_dict(_json_entry(md, "lidarpilot.actions")),
+            decision_rate_hz=_number_entry(md, "lidarpilot.decision_rate_hz"),
             lidar_model=md["lidarpilot.lidar_model"],
-            goal_radius_m=goal_radius,
+            goal_radius_m=_number_entry(md, "lidarpilot.goal_radius_m", default=0.2),
         )
 
     def to_json(self) -> str:
@@ -206,16 +224,70 @@ class PolicyContract:
 
 
 def _from_dict(cls: type, d: dict[str, Any], where: str):
-    """Build a frozen dataclass from a dict, ignoring documentation-only keys, naming bad fields."""
+    """Build a frozen dataclass from a dict, ignoring documentation-only keys, naming bad fields (the
+    dataclass's own checks type-check every value)."""
     if not isinstance(d, dict):
         raise ContractError(f"{where} must be an object, got {type(d).__name__}")
-    names = {f.name: f for f in dataclasses.fields(cls)}
     kwargs = {}
-    for name in names:
-        if name not in d:
-            raise ContractError(f"{where}.{name} is missing")
-        kwargs[name] = tuple(d[name]) if isinstance(d[name], list) else d[name]
+    for f in dataclasses.fields(cls):
+        if f.name not in d:
+            raise ContractError(f"{where}.{f.name} is missing")
+        kwargs[f.name] = d[f.name]
+    return cls(**kwargs)
+
+
+def _json_entry(md: dict[str, Any], key: str) -> Any:
+    text = md[key]
+    if not isinstance(text, str):
+        raise ContractError(f"{key} must be a JSON string, got {type(text).__name__}")
     try:
-        return cls(**kwargs)
-    except TypeError as e:
-        raise ContractError(f"{where}: {e}") from None
+        return json.loads(text)
+    except (ValueError, RecursionError) as e:  # JSONDecodeError, an over-long integer, nesting too deep
+        raise ContractError(f"model metadata: contract entry {key} is not valid JSON: {e}") from None
+
+
+def _number_entry(md: dict[str, Any], key: str, default: float | None = None) -> float:
+    """A metadata number: a string holding one (ONNX metadata_props are strings) or, from JSON, a number."""
+    value = md.get(key, default)
+    name = key.removeprefix("lidarpilot.")
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            raise ContractError(f"{name} must be a number, got {value!r}") from None
+    return _real(value, name, finite=False)
+
+
+def _set(obj: Any, name: str, value: Any) -> None:
+    object.__setattr__(obj, name, value)  # frozen dataclasses normalise their own fields in __post_init__
+
+
+def _integer(value: Any, name: str, lo: int, hi: int) -> int:
+    """An integer (a Python or numpy int; not a bool, a float or a string) in [lo, hi]."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ContractError(f"{name} must be an integer, got {value!r}")
+    value = int(value)
+    if not lo <= value <= hi:
+        raise ContractError(f"{name} must be >= {lo} and <= {hi}, got {value!r}")
+    return value
+
+
+def _real(value: Any, name: str, *, finite: bool = True) -> float:
+    """A real number (int or float, numpy's too; not a bool or a string), finite unless told otherwise."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ContractError(f"{name} must be a number, got {value!r}")
+    value = float(value)
+    if finite and not math.isfinite(value):
+        raise ContractError(f"{name} must be finite, got {value!r}")
+    return value
+
+
+def _reals(value: Any, name: str) -> tuple[float, ...]:
+    """A list (tuple, 1-D array) of finite numbers, at most MAX_ACTIONS long; a string is not a list."""
+    if getattr(value, "ndim", None) == 1:
+        value = list(value)  # a numpy vector from training code
+    if not isinstance(value, (list, tuple)):
+        raise ContractError(f"{name} must be a list of numbers, got {value!r}")
+    if len(value) > MAX_ACTIONS:
+        raise ContractError(f"{name} has {len(value)} entries, at most {MAX_ACTIONS} are allowed")
+    return tuple(_real(v, f"{name}[{i}]") for i, v in enumerate(value))

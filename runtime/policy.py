@@ -1,10 +1,12 @@
 """The policy on the robot: an ONNX model run by onnxruntime, with the contract it was trained under.
 
-`Policy.load(path, lidar)` opens the file with one intra-op thread and sequential execution (a small MLP
-gains nothing from more threads and loses determinism and latency to them), reads the `PolicyContract`
-from the model's metadata and checks it, and the graph's input/output shapes, against the lidar actually
-fitted (config [lidar]). Any mismatch or a missing contract is a `PolicyError` naming the field: the
-daemon refuses to start rather than feed a network inputs it was not trained on.
+`Policy.load(path, lidar, supervisor)` reads the file (a regular file of at most MAX_MODEL_BYTES, never a
+device or a FIFO) and opens it with one intra-op thread and sequential execution (a small MLP gains nothing
+from more threads and loses determinism and latency to them), reads the `PolicyContract` from the model's
+metadata and checks it, and the graph's input/output shapes, against the lidar actually fitted (config
+[lidar]) and its action table against the supervisor's speed limits (config [supervisor]). Any mismatch or
+a missing contract is a `PolicyError` naming the field: the daemon refuses to start rather than feed a
+network inputs it was not trained on, or clamp every command it gives.
 
 `act(obs)` returns (action, q_values). Non-finite Q-values raise `NonFiniteOutput`; the control loop turns
 that into a stop with reason "policy_fault", never into a command.
@@ -13,20 +15,32 @@ that into a stop with reason "policy_fault", never into a command.
 from __future__ import annotations
 
 import hashlib
-import math
 import os
 from typing import Protocol
 
 import numpy as np
 import onnxruntime as ort
 
-from runtime.config import LidarSettings
+from runtime.config import LidarSettings, SupervisorSettings
 from runtime.contract import ContractError, PolicyContract
+from runtime.files import InputFileError, read_bounded
 
-__all__ = ["Policy", "PolicyError", "NonFiniteOutput", "PolicyLike", "check_contract"]
+__all__ = [
+    "Policy",
+    "PolicyError",
+    "NonFiniteOutput",
+    "PolicyLike",
+    "check_contract",
+    "check_action_limits",
+    "MAX_MODEL_BYTES",
+]
 
 _ANGLE_TOL_DEG = 1e-6
 _RANGE_TOL_M = 1e-9
+_SPEED_TOL = 1e-9
+MAX_MODEL_BYTES = 64 << 20
+"""Largest model file read (the paper's 124-124 MLP is 166 kB): a bigger file, or a device such as
+/dev/zero, is refused before onnxruntime sees it."""
 
 
 class PolicyError(ValueError):
@@ -45,8 +59,11 @@ class PolicyLike(Protocol):
     def act(self, obs: np.ndarray) -> tuple[int, np.ndarray]: ...
 
 
-def check_contract(contract: PolicyContract, lidar: LidarSettings) -> None:
-    """Refuse a contract that does not fit the configured lidar; ContractError names the field."""
+def check_contract(
+    contract: PolicyContract, lidar: LidarSettings, supervisor: SupervisorSettings | None = None
+) -> None:
+    """Refuse a contract that does not fit the configured lidar (and, given the supervisor's settings, an
+    action table beyond its limits); ContractError names the field."""
     obs = contract.observation
     if contract.lidar_model != lidar.model:
         raise ContractError(
@@ -68,12 +85,24 @@ def check_contract(contract: PolicyContract, lidar: LidarSettings) -> None:
             f"observation.max_range_m: the model reads ranges up to {obs.max_range_m:g} m, the lidar "
             f"measures only up to {lidar.max_range_m:g} m (lidar.max_range_m)"
         )
-    if obs.n_bins < 2:  # pragma: no cover - ObservationSpec already refuses it
-        raise ContractError("observation.n_bins must be >= 2")
-    if not (math.isfinite(contract.decision_rate_hz) and contract.decision_rate_hz > 0):
-        raise ContractError(f"decision_rate_hz must be a positive number, got {contract.decision_rate_hz!r}")
-    if not (math.isfinite(contract.goal_radius_m) and contract.goal_radius_m > 0):
-        raise ContractError(f"goal_radius_m must be a positive number, got {contract.goal_radius_m!r}")
+    if supervisor is not None:
+        check_action_limits(contract, supervisor)
+
+
+def check_action_limits(contract: PolicyContract, supervisor: SupervisorSettings) -> None:
+    """Refuse an action table that asks for more than the supervisor allows (|v| > max_v_m_s or
+    |omega| > max_omega_rad_s). The supervisor would clamp such a command every decision, so the robot
+    would not do what the policy was trained to expect: refused at load, naming the entry, not clamped."""
+    acts = contract.actions
+    for name, values, limit_name, limit, unit in (
+        ("v_m_s", acts.v_m_s, "max_v_m_s", supervisor.max_v_m_s, "m/s"),
+        ("omega_rad_s", acts.omega_rad_s, "max_omega_rad_s", supervisor.max_omega_rad_s, "rad/s"),
+    ):
+        for i, value in enumerate(values):
+            if abs(value) > limit + _SPEED_TOL:
+                raise ContractError(
+                    f"actions.{name}[{i}] = {value:g} {unit} exceeds supervisor.{limit_name} = {limit:g}"
+                )
 
 
 def _wrap_deg(a: float) -> float:
@@ -96,16 +125,20 @@ class Policy:
         self._feed = np.zeros((1, self.obs_size), dtype=np.float32)
 
     @classmethod
-    def load(cls, path: str | os.PathLike, lidar: LidarSettings | None = None) -> Policy:
-        """Open and validate a model file; PolicyError names what is wrong."""
+    def load(
+        cls,
+        path: str | os.PathLike,
+        lidar: LidarSettings | None = None,
+        supervisor: SupervisorSettings | None = None,
+    ) -> Policy:
+        """Open and validate a model file (a regular file of at most MAX_MODEL_BYTES), its contract against
+        `lidar` and its action table against `supervisor`'s limits, each when given; PolicyError names
+        what is wrong."""
         path = os.fspath(path)
         try:
-            with open(path, "rb") as f:
-                blob = f.read()
-        except FileNotFoundError:
-            raise PolicyError(f"model {path}: file not found") from None
-        except OSError as e:
-            raise PolicyError(f"model {path}: cannot read: {e.strerror or e}") from None
+            blob = read_bounded(path, MAX_MODEL_BYTES, "MAX_MODEL_BYTES")
+        except InputFileError as e:
+            raise PolicyError(f"model {path}: {e}") from None
         so = ort.SessionOptions()
         so.intra_op_num_threads = 1
         so.inter_op_num_threads = 1
@@ -121,7 +154,9 @@ class Policy:
         try:
             contract = PolicyContract.from_metadata(md)
             if lidar is not None:
-                check_contract(contract, lidar)
+                check_contract(contract, lidar, supervisor)
+            elif supervisor is not None:
+                check_action_limits(contract, supervisor)
         except ContractError as e:
             raise PolicyError(f"model {path}: {e}") from None
         _check_io(sess, contract, path)

@@ -67,3 +67,106 @@ def test_action_table():
     assert t.n == 5 and t.command(0) == (0.3, 1.5) and t.command(4) == (0.3, -1.5)
     with pytest.raises(ContractError):
         ActionTable((0.3,), (1.0, 2.0))
+
+
+# -- every field type-checked when read from a model file (issue 11, item 7) ------------------------------
+def _md_with(section: str, **changes) -> dict[str, str]:
+    md = PolicyContract().to_metadata()
+    d = json.loads(md[f"lidarpilot.{section}"])
+    d.update(changes)
+    md[f"lidarpilot.{section}"] = json.dumps(d)
+    return md
+
+
+@pytest.mark.parametrize("section,changes,needle", [
+    ("actions", {"v_m_s": "0.3"}, "actions.v_m_s must be a list of numbers, got '0.3'"),
+    ("actions", {"v_m_s": "03333"}, "actions.v_m_s must be a list of numbers, got '03333'"),
+    ("actions", {"omega_rad_s": {"a": 1}}, "actions.omega_rad_s must be a list of numbers"),
+    ("actions", {"v_m_s": [0.3, 0.3, "3", 0.3, 0.3]}, "actions.v_m_s[2] must be a number, got '3'"),
+    ("actions", {"v_m_s": [0.3, 0.3, True, 0.3, 0.3]}, "actions.v_m_s[2] must be a number, got True"),
+    ("actions", {"omega_rad_s": [1.5, None, 0, 0, 0]}, "actions.omega_rad_s[1] must be a number, got None"),
+    ("actions", {"omega_rad_s": [1.5, 0, 0, 0, [1]]}, "actions.omega_rad_s[4] must be a number"),
+    ("actions", {"v_m_s": [], "omega_rad_s": []}, "non-empty"),
+    ("observation", {"min_quality": "x"}, "observation.min_quality must be an integer, got 'x'"),
+    ("observation", {"min_quality": 1.5}, "observation.min_quality must be an integer, got 1.5"),
+    ("observation", {"min_quality": True}, "observation.min_quality must be an integer, got True"),
+    ("observation", {"n_bins": "181"}, "observation.n_bins must be an integer, got '181'"),
+    ("observation", {"n_bins": 181.0}, "observation.n_bins must be an integer, got 181.0"),
+    ("observation", {"n_bins": 10**9}, "observation.n_bins must be >= 2 and <= 100000, got 1000000000"),
+    ("observation", {"fov_deg": "180"}, "observation.fov_deg must be a number, got '180'"),
+    ("observation", {"fov_deg": None}, "observation.fov_deg must be a number, got None"),
+    ("observation", {"mount_yaw_deg": False}, "observation.mount_yaw_deg must be a number, got False"),
+    ("observation", {"mount_yaw_deg": 1e400}, "observation.mount_yaw_deg must be finite"),
+    ("observation", {"min_range_m": [0.15]}, "observation.min_range_m must be a number, got [0.15]"),
+    ("observation", {"max_range_m": 1e400}, "observation.max_range_m must be finite"),
+    ("observation", {"max_goal_distance_m": "6"}, "observation.max_goal_distance_m must be a number"),
+    ("observation", {"empty_bin_rule": 0}, "observation.empty_bin_rule must be one of"),
+    ("observation", {"empty_bin_rule": ["nearest"]}, "observation.empty_bin_rule must be one of"),
+])
+def test_a_field_of_the_wrong_type_is_a_contract_error_naming_it(section, changes, needle):
+    # before: "0.3" became a table of characters (a ValueError traceback), "03333" was read as v=(0,3,3,3,3),
+    # min_quality="x" was accepted (a ValueError later, in the observation code), n_bins=181.0 was refused
+    # only by accident and 1e400 (inf) ranges were accepted
+    with pytest.raises(ContractError) as e:
+        PolicyContract.from_metadata(_md_with(section, **changes))
+    assert needle in str(e.value)
+
+
+@pytest.mark.parametrize("key,value,needle", [
+    ("lidarpilot.decision_rate_hz", "fast", "decision_rate_hz must be a number, got 'fast'"),
+    ("lidarpilot.decision_rate_hz", "nan", "decision_rate_hz must be a finite number > 0"),
+    ("lidarpilot.decision_rate_hz", "1e400", "decision_rate_hz must be a finite number > 0"),
+    ("lidarpilot.decision_rate_hz", "0", "decision_rate_hz must be a finite number > 0"),
+    ("lidarpilot.decision_rate_hz", True, "decision_rate_hz must be a number, got True"),
+    ("lidarpilot.goal_radius_m", "-1", "goal_radius_m must be a finite number > 0"),
+    ("lidarpilot.goal_radius_m", None, "goal_radius_m must be a number, got None"),
+    ("lidarpilot.lidar_model", 3, "lidar_model must be a non-empty string, got 3"),
+    ("lidarpilot.lidar_model", "", "lidar_model must be a non-empty string"),
+    ("lidarpilot.contract_version", 1, "contract_version"),
+])
+def test_top_level_entries_are_type_checked(key, value, needle):
+    # metadata_props are strings; a contract read with from_json can hold anything (before: a TypeError
+    # traceback from float(None), and "nan"/"1e400" rates were accepted by from_metadata)
+    md = {**PolicyContract().to_metadata(), key: value}
+    with pytest.raises(ContractError) as e:
+        PolicyContract.from_metadata(md)
+    assert needle in str(e.value)
+
+
+def test_metadata_that_is_not_an_object_is_named():
+    with pytest.raises(ContractError, match="metadata must be an object"):
+        PolicyContract.from_metadata(["lidarpilot.actions"])
+    with pytest.raises(ContractError, match="actions must be an object, got list"):
+        PolicyContract.from_metadata({**PolicyContract().to_metadata(), "lidarpilot.actions": "[1, 2]"})
+
+
+def test_constructing_in_code_is_checked_too_and_numbers_are_normalised():
+    import numpy as np
+
+    with pytest.raises(ContractError, match=r"actions.v_m_s must be a list of numbers, got '0.3'"):
+        ActionTable(v_m_s="0.3", omega_rad_s="1.5")
+    with pytest.raises(ContractError, match=r"observation.min_quality must be an integer, got 'x'"):
+        ObservationSpec(min_quality="x")
+    with pytest.raises(ContractError, match="decision_rate_hz"):
+        PolicyContract(decision_rate_hz="8")
+    # numpy scalars (training code hands them over) are numbers; they are stored as plain int / float
+    spec = ObservationSpec(n_bins=np.int64(37), fov_deg=np.float32(90.0), max_range_m=4)
+    assert type(spec.n_bins) is int and type(spec.fov_deg) is float and type(spec.max_range_m) is float
+    t = ActionTable(v_m_s=np.array([0.3, 0.0]), omega_rad_s=[1, np.float32(-1.0)])
+    assert t.v_m_s == (0.3, 0.0) and t.omega_rad_s == (1.0, -1.0)
+    assert all(type(x) is float for x in t.v_m_s + t.omega_rad_s)
+    assert PolicyContract.from_metadata(PolicyContract(actions=t).to_metadata()).actions == t
+
+
+def test_the_shipped_metadata_format_still_reads():
+    # the exact JSON the shipped models carry (models/*.onnx): documentation keys beside the fields
+    md = {
+        "lidarpilot.contract_version": "1",
+        "lidarpilot.actions": '{"omega_rad_s": [1.5, 0.75, 0.0, -0.75, -1.5], "v_m_s": [0.3, 0.3, 0.3, 0.3, 0.3]}',
+        "lidarpilot.decision_rate_hz": "8.05",
+        "lidarpilot.goal_radius_m": "0.2",
+        "lidarpilot.lidar_model": "A1M8",
+        "lidarpilot.observation": json.dumps({**PolicyContract().observation.to_dict()}),
+    }
+    c = PolicyContract.from_metadata(md)
+    assert c.decision_rate_hz == 8.05 and c.actions == ActionTable() and c.observation == ObservationSpec()

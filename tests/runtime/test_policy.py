@@ -3,18 +3,25 @@
 from __future__ import annotations
 
 import json
+import os
+import resource
+import subprocess
+import threading
+from pathlib import Path
 
 import numpy as np
 import onnx
 import pytest
 from onnx import numpy_helper
 
-from runtime.config import LidarSettings
-from runtime.contract import ActionTable, ObservationSpec, PolicyContract
-from runtime.policy import NonFiniteOutput, Policy, PolicyError
+from harness.closed_loop import lidarpilot_cmd
+from runtime.config import LidarSettings, SupervisorSettings
+from runtime.contract import ActionTable, ContractError, ObservationSpec, PolicyContract
+from runtime.policy import MAX_MODEL_BYTES, NonFiniteOutput, Policy, PolicyError, check_contract
 from tests.policy_models import make_mlp_model
 
 LIDAR = LidarSettings(device="/dev/null")
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def numpy_forward(path, obs: np.ndarray) -> np.ndarray:
@@ -133,3 +140,99 @@ def test_not_a_model_file(tmp_path):
         Policy.load(bad, LIDAR)
     with pytest.raises(PolicyError, match="file not found"):
         Policy.load(tmp_path / "absent.onnx", LIDAR)
+
+
+# -- an action table beyond the supervisor's limits is refused at load (issue 11, item 2) -------------------
+@pytest.mark.parametrize("actions,needle", [
+    (ActionTable((0.3, 50.0), (0.0, 0.0)), "actions.v_m_s[1] = 50 m/s exceeds supervisor.max_v_m_s = 0.5"),
+    (ActionTable((-0.6, 0.3), (0.0, 0.0)), "actions.v_m_s[0] = -0.6 m/s exceeds supervisor.max_v_m_s = 0.5"),
+    (ActionTable((0.3, 0.3), (2.5, 0.0)), "actions.omega_rad_s[0] = 2.5 rad/s exceeds supervisor.max_omega_rad_s = 2"),
+])
+def test_an_action_table_beyond_the_supervisor_limits_is_refused(tmp_path, actions, needle):
+    # before: Policy.load took no supervisor settings; the supervisor clamped every such command silently
+    path = make_mlp_model(tmp_path / "m.onnx", PolicyContract(actions=actions), hidden=(8,))
+    for kwargs in ({"lidar": LIDAR}, {}):  # checked with or without a lidar to check against
+        with pytest.raises(PolicyError) as e:
+            Policy.load(path, supervisor=SupervisorSettings(), **kwargs)
+        assert needle in str(e.value) and str(path) in str(e.value)
+    Policy.load(path, LIDAR)  # without the supervisor's settings the file itself is fine
+
+
+def test_an_action_table_at_the_limits_is_accepted(tmp_path):
+    sup = SupervisorSettings(max_v_m_s=0.3, max_omega_rad_s=1.5)
+    pol = Policy.load(make_mlp_model(tmp_path / "m.onnx", hidden=(8,)), LIDAR, sup)
+    assert pol.contract.actions == ActionTable()
+    with pytest.raises(ContractError, match=r"actions.v_m_s\[0\] = 0.3 m/s exceeds supervisor.max_v_m_s = 0.29"):
+        check_contract(pol.contract, LIDAR, SupervisorSettings(max_v_m_s=0.29))
+
+
+@pytest.mark.parametrize("model", sorted(str(p.relative_to(ROOT)) for p in ROOT.glob("models/**/*.onnx")))
+def test_the_shipped_models_pass_the_default_limits(model):
+    pol = Policy.load(ROOT / model, LIDAR, SupervisorSettings())
+    assert max(abs(v) for v in pol.contract.actions.v_m_s) <= SupervisorSettings().max_v_m_s
+
+
+# -- the model path: a regular file of bounded size, never a device or a FIFO (issue 11, item 8) -----------
+def test_a_fifo_is_refused_without_blocking(tmp_path):
+    # before: open() blocked until a writer came (forever, here)
+    fifo = tmp_path / "model.onnx"
+    os.mkfifo(fifo)
+    outcome: list[BaseException | None] = []
+
+    def load():
+        try:
+            Policy.load(fifo, LIDAR)
+            outcome.append(None)
+        except BaseException as e:  # noqa: BLE001 - handed to the test thread
+            outcome.append(e)
+
+    t = threading.Thread(target=load, daemon=True)
+    t.start()
+    t.join(timeout=30)
+    if t.is_alive():  # release the blocked open so that the thread ends
+        os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+        t.join(timeout=30)
+        pytest.fail("Policy.load blocked on a FIFO")
+    assert isinstance(outcome[0], PolicyError) and "not a regular file (a FIFO)" in str(outcome[0])
+
+
+def test_a_directory_and_a_device_are_refused(tmp_path):
+    with pytest.raises(PolicyError, match=r"not a regular file \(a directory\)"):
+        Policy.load(tmp_path, LIDAR)
+    with pytest.raises(PolicyError, match=r"model /dev/null: not a regular file \(a character device\)"):
+        Policy.load("/dev/null", LIDAR)
+
+
+def test_a_file_over_the_size_limit_is_refused_before_onnxruntime_sees_it(tmp_path):
+    big = tmp_path / "big.onnx"
+    with open(big, "wb") as f:
+        f.truncate(MAX_MODEL_BYTES + 1)  # sparse: no disk used
+    with pytest.raises(PolicyError, match=r"larger than 64 MiB \(MAX_MODEL_BYTES\)"):
+        Policy.load(big, LIDAR)
+
+
+def test_dev_zero_through_the_cli_is_one_line_and_exit_2(tmp_path):
+    # before: read /dev/zero until memory ran out (here: a MemoryError traceback under a 3 GiB address-space
+    # limit; on the robot, the OOM killer)
+    def limit_memory():
+        resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))
+
+    r = subprocess.run(
+        [*lidarpilot_cmd(), "run", "--model", "/dev/zero", "--lidar", "/dev/x",
+         "--base", "kobuki:/dev/y", "--goal", "1,0"],
+        capture_output=True, text=True, timeout=120, preexec_fn=limit_memory, cwd=tmp_path,
+    )
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().splitlines() == [
+        "lidarpilot run: error: model /dev/zero: not a regular file (a character device)"]
+
+
+def test_the_daemon_refuses_a_model_faster_than_its_limits(tmp_path):
+    # before: `lidarpilot run` loaded it and the supervisor clamped every command to 0.5 m/s
+    path = make_mlp_model(tmp_path / "fast.onnx", PolicyContract(actions=ActionTable((50.0,) * 5, (0.0,) * 5)),
+                          hidden=(8,))
+    r = subprocess.run([*lidarpilot_cmd(), "run", "--model", str(path), "--lidar", "/dev/x", "--base",
+                        "kobuki:/dev/y", "--goal", "1,0"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip().splitlines() == [
+        f"lidarpilot run: error: model {path}: actions.v_m_s[0] = 50 m/s exceeds supervisor.max_v_m_s = 0.5"]
