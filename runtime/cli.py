@@ -224,13 +224,14 @@ def prepare_run(argv: list[str]) -> config_mod.DaemonConfig:
 def _fail(message: str, cfg: config_mod.DaemonConfig | None = None) -> int:
     print(f"lidarpilot run: error: {message}", file=sys.stderr, flush=True)
     if cfg is not None and cfg.report:
-        import json
+        from runtime.atomic import write_json_atomic
 
         try:
-            with open(cfg.report, "w", encoding="utf-8") as f:
-                json.dump({"exit_code": 2, "exit_reason": message, "decisions": 0, "commands_sent": 0}, f)
-        except OSError:
-            pass
+            write_json_atomic(cfg.report, {"exit_code": 2, "exit_reason": message, "decisions": 0,
+                                           "commands_sent": 0})
+        except OSError as e:
+            print(f"lidarpilot run: report {cfg.report} not written: {e.strerror or e}", file=sys.stderr,
+                  flush=True)
     return 2
 
 

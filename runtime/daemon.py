@@ -18,7 +18,6 @@ startup_timeout_s, 1 an unexpected error. A report is written on every exit (doc
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import math
 import os
@@ -33,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from firmware_bridge.base import BaseDriver, BaseState
+from runtime.atomic import write_json_atomic
 from runtime.config import DaemonConfig
 from runtime.latency import LatencyHistogram
 from runtime.lidar.reader import LidarReader
@@ -122,6 +122,7 @@ class Daemon:
         self.reader: LidarReader | None = None
         self.base: BaseDriver | None = None
         self.recorder: FlightRecorder | None = None
+        self._record_failure_seen = False
         self.gc = GcControl(config.realtime.gc)
         self.decisions = 0
         self.commands_sent = 0
@@ -195,6 +196,7 @@ class Daemon:
                 "contract": self.contract.to_metadata(),
                 "config": cfg.to_dict(),
             })
+            self._check_record()
         base_factory = self._base_factory
         if base_factory is None:
             from firmware_bridge.factory import open_base as base_factory
@@ -238,8 +240,6 @@ class Daemon:
 
     # -- the loop ----------------------------------------------------------------------------------
     def _loop(self) -> None:
-        if self._stop_request is not None:
-            return
         while self._stop_request is None:
             wait = self.step()
             if wait is not None:
@@ -340,6 +340,22 @@ class Daemon:
                 q=q, proposed=proposed, command=(verdict.v_m_s, verdict.omega_rad_s), stop=verdict.stop_reason,
                 latency_ms=latency_ms,
             )
+            if self.recorder.failed:
+                self._check_record()
+
+    def _check_record(self) -> None:
+        """A flight record that failed (disk full): say so once, count it, and go on or stop the run."""
+        rec = self.recorder
+        if rec is None or not rec.failed or self._record_failure_seen:
+            return
+        self._record_failure_seen = True
+        self.faults["record_write_failed"] += 1
+        mode = getattr(self.cfg, "on_record_error", "continue")
+        what = "stopping the run" if mode == "stop" else "driving on without it"
+        log.error("flight record %s: %s; closed with %d decisions in it; %s (on_record_error = %r)",
+                  rec.path, rec.error, rec.decisions_written, what, mode)
+        if mode == "stop":
+            self.request_stop(f"on_record_error: flight record {rec.path}: {rec.error}")
 
     def _ranked_alternatives(self, q: np.ndarray, action: int) -> Iterator[tuple[float, float]]:
         """The network's other actions as commands, best Q first (lazily: most decisions never ask)."""
@@ -381,10 +397,8 @@ class Daemon:
             except Exception as e:
                 log.warning("base close failed: %s", e)
         if self.recorder is not None:
-            try:
-                self.recorder.close()
-            except OSError as e:
-                log.warning("flight record close failed: %s", e)
+            self.recorder.close()  # never raises; a failure is in its error
+            self._check_record()
         self.gc.stop()
         self._t_end = self._clock()
 
@@ -448,15 +462,19 @@ class Daemon:
             "policy": getattr(self.policy, "describe", lambda: {})(),
             "realtime_warnings": self.realtime_warnings,
             "gc_collections": self.gc.collections,
+            "record": self._record_stats(),
         }
 
+    def _record_stats(self) -> dict[str, Any] | None:
+        if self.recorder is not None:
+            return self.recorder.stats()
+        if self.cfg.record:  # configured, never opened (a stop before start-up)
+            return {"path": self.cfg.record, "decisions_written": 0, "decisions_dropped": 0, "error": None}
+        return None
+
     def write_report(self, path: str) -> None:
-        """Write the report atomically (temp file + rename)."""
-        tmp = f"{path}.tmp.{os.getpid()}"
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(self.report(), f, indent=2, sort_keys=True, default=_json_default)
-            f.write("\n")
-        os.replace(tmp, path)
+        """Write the report atomically (temp file + rename); raises OSError, leaving no temp file."""
+        write_json_atomic(path, self.report(), indent=2, sort_keys=True, default=_json_default)
 
 
 def peak_rss_mb() -> float:

@@ -36,7 +36,6 @@ __all__ = ["FlightRecorder", "read_record", "replay", "ReplayResult", "replay_co
 
 FORMAT = "lidarpilot-flight-record"
 VERSION = 1
-FLUSH_EVERY_S = 1.0
 
 
 class RecordError(ValueError):
@@ -52,16 +51,62 @@ def _b64_f32(s: str) -> np.ndarray:
 
 
 class FlightRecorder:
-    """Appends decisions to a JSON-lines file; flushed at least every second and on close."""
+    """Appends decisions to a JSON-lines file, each line handed to the OS as it is written (one write per
+    decision, ~1.3 kB at 8 Hz: nothing to the loop, and a killed daemon loses no decision).
+
+    A record that cannot be written (disk full: ENOSPC; file size limit: EFBIG; any OSError, from the open on)
+    never raises into the control loop: the file is closed, `error` says what happened, later decisions are
+    counted in `decisions_dropped`, and the daemon decides whether the robot goes on (config
+    `on_record_error`). `decisions_written` counts the decisions whose line is in the file (a failing
+    write can leave part of one line, which `read_record` ignores as a cut last line).
+    """
 
     def __init__(self, path: str | Path, header: dict[str, Any]):
         self.path = str(path)
-        self._f: IO[str] = open(self.path, "w", encoding="utf-8")  # noqa: SIM115 - closed in close()
         self.decisions = 0
-        self._last_flush = time.monotonic()
+        """Decisions handed to the recorder (written or dropped)."""
+        self.decisions_written = 0
+        self.error: str | None = None
+        self._f: IO[str] | None = None
         head = {"format": FORMAT, "version": VERSION, "created_unix_s": time.time(), **header}
-        self._f.write(json.dumps(head, sort_keys=True) + "\n")
-        self._f.flush()
+        try:
+            self._f = open(self.path, "w", encoding="utf-8")  # noqa: SIM115 - closed in close()
+            self._f.write(json.dumps(head, sort_keys=True) + "\n")
+            self._f.flush()
+        except OSError as e:
+            self._failed("header", e)
+
+    @property
+    def failed(self) -> bool:
+        return self.error is not None
+
+    @property
+    def decisions_dropped(self) -> int:
+        return self.decisions - self.decisions_written
+
+    def stats(self) -> dict[str, Any]:
+        """For the daemon's report: {path, decisions_written, decisions_dropped, error}."""
+        return {"path": self.path, "decisions_written": self.decisions_written,
+                "decisions_dropped": self.decisions_dropped, "error": self.error}
+
+    def _failed(self, what: str, e: OSError) -> None:
+        """Close the file after a write error, without raising; keep the first error."""
+        if self.error is None:
+            self.error = f"{what} not written: {e.strerror or e}" + (f" (errno {e.errno})" if e.errno else "")
+        f, self._f = self._f, None
+        if f is not None:
+            try:
+                f.close()
+            except OSError:
+                return  # flushing what was buffered failed again; the descriptor is closed all the same
+
+    def _flush(self, what: str) -> None:
+        try:
+            self._f.flush()
+        except OSError as e:
+            self._failed(what, e)
+            return
+        self.decisions_written = self.decisions
 
     def write(
         self,
@@ -82,6 +127,9 @@ class FlightRecorder:
         stop: str | None,
         latency_ms: float | None,
     ) -> None:
+        if self._f is None:  # failed earlier: counted as dropped
+            self.decisions += 1
+            return
         rec = {
             "i": self.decisions,
             "t": round(t_s, 6),
@@ -100,18 +148,30 @@ class FlightRecorder:
             "stop": stop,
             "latency_ms": None if latency_ms is None else round(float(latency_ms), 4),
         }
-        self._f.write(json.dumps(rec, separators=(",", ":")) + "\n")
         self.decisions += 1
-        now = time.monotonic()
-        if now - self._last_flush >= FLUSH_EVERY_S:
-            self._f.flush()
-            self._last_flush = now
+        try:
+            self._f.write(json.dumps(rec, separators=(",", ":")) + "\n")
+        except OSError as e:
+            self._failed(f"decision {rec['i']}", e)
+            return
+        self._flush(f"decision {rec['i']}")
 
     def close(self) -> None:
-        if self._f.closed:
+        """Write the end line and close (never raises; a failure is kept in `error`)."""
+        if self._f is None:
             return
-        self._f.write(json.dumps({"end": True, "decisions": self.decisions}) + "\n")
-        self._f.close()
+        try:
+            self._f.write(json.dumps({"end": True, "decisions": self.decisions}) + "\n")
+        except OSError as e:
+            self._failed("end line", e)
+            return
+        self._flush("end line")
+        if self._f is not None:
+            f, self._f = self._f, None
+            try:
+                f.close()
+            except OSError as e:
+                self._failed("close", e)
 
 
 def read_record(path: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:

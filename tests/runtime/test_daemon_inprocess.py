@@ -8,6 +8,7 @@ one pass at a time with Daemon.step(). The policy is the real onnxruntime Policy
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import math
 import tracemalloc
@@ -454,3 +455,50 @@ def test_latency_state_does_not_grow_with_decisions(rig):
             if s.traceback[0].filename.endswith(watched) and s.size_diff > 0}
     assert sum(kept.values()) < 2048, f"bytes kept after 400 more decisions: {kept}"
     assert rig.report()["latency_ms"]["n"] == 420
+
+
+def _with_record_error_mode(cfg: DaemonConfig, mode: str) -> None:
+    """Set on_record_error on a (frozen) config, whether or not DaemonConfig has the field yet."""
+    object.__setattr__(cfg, "on_record_error", mode)
+
+
+def test_a_record_that_cannot_be_written_is_closed_and_counted_and_the_robot_drives_on(goal_model, caplog):
+    r = Rig(goal_model, record="/dev/full")  # every write: ENOSPC, a full disk
+    with caplog.at_level(logging.ERROR, logger="lidarpilot"):
+        r.start()
+        cmds = [r.decide() for _ in range(5)]
+    assert all(drives(c) for c in cmds)
+    rec = r.report()["record"]
+    assert rec["path"] == "/dev/full" and rec["decisions_written"] == 0 and rec["decisions_dropped"] == 5
+    assert "No space left on device" in rec["error"]
+    assert r.report()["faults_by_kind"] == {"record_write_failed": 1}
+    assert len([x for x in caplog.records if "flight record" in x.getMessage()]) == 1
+
+
+def test_on_record_error_stop_ends_the_run_cleanly_with_the_reason(goal_model):
+    r = Rig(goal_model, record="/dev/full")
+    _with_record_error_mode(r.cfg, "stop")
+    assert r.daemon.run() == 0
+    rep = r.report()
+    assert rep["exit_code"] == 0 and rep["exit_reason"].startswith("on_record_error: flight record /dev/full")
+    assert "No space left on device" in rep["exit_reason"] and rep["decisions"] == 0
+    assert [c[0] for c in r.base.commands] == ["stop", "stop"] and r.base.closed and r.reader.closed
+
+
+def test_the_report_is_written_atomically_and_a_failed_write_leaves_no_temp_file(rig, tmp_path):
+    path = tmp_path / "report.json"
+    rig.decide()
+    rig.daemon.write_report(str(path))
+    assert json.loads(path.read_text())["decisions"] == 1
+    rig.daemon.realtime_warnings = [BrokenJson()]  # json raises half-way through the file
+    with pytest.raises(ValueError):
+        rig.daemon.write_report(str(path))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["report.json"]
+    assert json.loads(path.read_text())["decisions"] == 1, "the previous report is intact"
+
+
+class BrokenJson:
+    """A value whose JSON encoding fails (its str() raises), after part of the report was written."""
+
+    def __str__(self) -> str:
+        raise ValueError("cannot encode")
