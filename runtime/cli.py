@@ -15,10 +15,11 @@ import os
 import signal
 import sys
 from importlib.metadata import EntryPoint, entry_points
+from typing import Any
 
 from runtime import config as config_mod
 
-__all__ = ["main", "run_command", "prepare_run", "execute_run", "setup_logging"]
+__all__ = ["main", "run_command", "prepare_run", "execute_run", "setup_logging", "StopSignals", "STOP_SIGNALS"]
 
 COMMANDS_GROUP = "lidarpilot.commands"
 BENCH_GROUP = "lidarpilot.benchmarks"
@@ -207,6 +208,7 @@ def prepare_run(argv: list[str]) -> config_mod.DaemonConfig:
     }
     cfg = config_mod.load_config(args.config, overrides)
     cfg.require_runnable()
+    config_mod.check_output_paths(cfg, args.config)  # an output that is an input would be overwritten
     for what, path in (("report", cfg.report), ("record", cfg.record)):
         if path:
             d = os.path.dirname(os.path.abspath(path))
@@ -235,45 +237,92 @@ def _fail(message: str, cfg: config_mod.DaemonConfig | None = None) -> int:
     return 2
 
 
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT)
+"""Each one stops the robot and exits 0 with a report (systemd's stop, Ctrl-C, a closed terminal, Ctrl-\\)."""
+
+
+class StopSignals:
+    """The stop signals' handlers, installed first thing in `run` and kept until the report is written.
+
+    A handler only records the first signal and passes it to the daemon once there is one (`attach`): a
+    signal that arrives while the config is read or the policy loads is remembered, and the daemon then
+    starts stopped (it opens the devices only to stop them). Nothing else is safe in a signal handler."""
+
+    def __init__(self) -> None:
+        self.reason: str | None = None
+        self._daemon = None
+        self._old: dict[signal.Signals, Any] = {}
+
+    def install(self) -> StopSignals:
+        for s in STOP_SIGNALS:
+            self._old[s] = signal.signal(s, self._on_signal)
+        return self
+
+    def _on_signal(self, signum: int, _frame) -> None:
+        if self.reason is None:
+            self.reason = f"stopped by {signal.Signals(signum).name}"
+        if self._daemon is not None:
+            self._daemon.request_stop(self.reason)
+
+    def attach(self, daemon) -> None:
+        """From now on a signal stops `daemon`; one that came before is passed on now."""
+        self._daemon = daemon
+        if self.reason is not None:
+            daemon.request_stop(self.reason)
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old.clear()
+
+
 def run_command(argv: list[str]) -> int:
     """`lidarpilot run ...`; returns the exit code (2: bad flags/config/model, before any device is opened)."""
-    if any(a in ("-h", "--help") for a in argv):
-        build_run_parser().print_help()
-        return 0
+    signals = StopSignals().install()  # first: from here on a signal stops the robot cleanly
     try:
-        cfg = prepare_run(argv)
-    except ValueError as e:
-        return _fail(str(e))
-    setup_logging(cfg.log_level)
-    from runtime.policy import Policy, PolicyError
+        if any(a in ("-h", "--help") for a in argv):
+            build_run_parser().print_help()
+            return 0
+        try:
+            cfg = prepare_run(argv)
+        except ValueError as e:
+            return _fail(str(e))
+        setup_logging(cfg.log_level)
+        from runtime.policy import Policy, PolicyError
 
-    try:
-        policy = Policy.load(cfg.model, cfg.lidar, supervisor=cfg.supervisor)
-    except PolicyError as e:
-        return _fail(str(e), cfg)
-    return execute_run(cfg, policy)
+        try:
+            policy = Policy.load(cfg.model, cfg.lidar, supervisor=cfg.supervisor)
+        except PolicyError as e:
+            return _fail(str(e), cfg)
+        return execute_run(cfg, policy, signals)
+    finally:
+        signals.restore()
 
 
-def execute_run(cfg: config_mod.DaemonConfig, policy) -> int:
-    """Run the daemon with a loaded policy until a signal or an exit condition; write the report."""
+def execute_run(cfg: config_mod.DaemonConfig, policy, signals: StopSignals | None = None) -> int:
+    """Run the daemon with a loaded policy until a signal or an exit condition; write the report.
+
+    signals: the handlers `run_command` installed before loading the policy (a signal already received
+    stops the daemon before it drives); None installs them here (the benchmark's entry)."""
     from runtime.daemon import Daemon
 
-    daemon = Daemon(cfg, policy)
-
-    def on_signal(signum, _frame):
-        daemon.request_stop(f"stopped by {signal.Signals(signum).name}")
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    own = signals is None
+    if signals is None:
+        signals = StopSignals().install()
     try:
-        code = daemon.run()
+        daemon = Daemon(cfg, policy)
+        signals.attach(daemon)
+        try:
+            code = daemon.run()
+        finally:
+            if cfg.report:
+                try:
+                    daemon.write_report(cfg.report)
+                except (OSError, TypeError, ValueError) as e:
+                    log.error("report %s not written: %s", cfg.report, e)
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        if cfg.report:
-            try:
-                daemon.write_report(cfg.report)
-            except OSError as e:
-                log.error("report %s not written: %s", cfg.report, e)
+        if own:
+            signals.restore()
     rep = daemon.report()
     lat = rep["latency_ms"]
     log.info(

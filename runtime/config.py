@@ -27,11 +27,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import tomllib
+
+from runtime.files import InputFileError, file_kind, read_bounded
 
 __all__ = [
     "ConfigError",
@@ -43,10 +47,33 @@ __all__ = [
     "load_config",
     "config_from_dict",
     "LOG_LEVELS",
+    "RECORD_ERROR_ACTIONS",
+    "MAX_CONFIG_BYTES",
+    "check_output_paths",
 ]
 
 LOG_LEVELS = ("debug", "info", "warning", "error")
 GC_MODES = ("normal", "freeze", "disable")
+RECORD_ERROR_ACTIONS = ("continue", "stop")
+"""`on_record_error`: a flight record that fails to write is closed and counted and the robot goes on
+('continue'), or the daemon stops cleanly ('stop')."""
+
+# Upper bounds. Every time, count and size has one (tests/runtime/test_config.py walks every field), chosen
+# so that no value in range can overflow a thread primitive or an allocation: threading's waits refuse
+# timeouts above threading.TIMEOUT_MAX (~292 years), numpy refuses arrays beyond memory, and the reader's
+# back-off doubles only up to backoff_max_s.
+MAX_WAIT_S = 60.0
+"""Timeouts and back-offs of the devices' I/O threads."""
+MAX_STARTUP_S = 3600.0
+"""startup_timeout_s: waiting an hour for the devices to appear is already a deployment problem."""
+MAX_SAMPLES = 100_000
+"""Samples a revolution (an A1M8 gives ~250, the fastest RPLidar modes ~4000): the reader preallocates this many."""
+MAX_DECISIONS = 10**12
+"""max_decisions: about 4000 years at 8 Hz."""
+MAX_CPU = 1024
+"""CPU numbers for realtime.cpus are below this (the kernel's default CPU_SETSIZE) and this machine's count."""
+MAX_CONFIG_BYTES = 1 << 20
+"""Largest configuration file read (a full one is ~2 kB); a device such as /dev/zero is refused unread."""
 
 
 class ConfigError(ValueError):
@@ -64,39 +91,49 @@ class LidarSettings:
 
     device: str = ""
     """Serial device path, e.g. /dev/ttyUSB0 or /dev/rplidar (udev link) or an emulator's pty link."""
-    baudrate: int = field(default=115200, metadata=_num(1, integer=True))
+    baudrate: int = field(default=115200, metadata=_num(1, 4_000_000, integer=True))
     """Set explicitly, never guessed: A1M8/A2M8 115200, A2M12/A3 256000 (docs/rplidar.md, "Devices")."""
     model: str = "A1M8"
     """The device model fitted; must equal the model file's contract `lidar_model`."""
     mount_yaw_deg: float = field(default=0.0, metadata=_num(-360.0, 360.0))
     """Direction of the lidar's forward mark in the robot frame (CCW degrees); must equal the contract's."""
-    min_range_m: float = field(default=0.15, metadata=_num(0.0))
+    min_range_m: float = field(default=0.15, metadata=_num(0.0, 100.0))
     """Nearest valid return the device measures (A1M8: 0.15 m). The contract's min_range_m may not be below it."""
-    max_range_m: float = field(default=12.0, metadata=_num(0.0, lo_open=True))
+    max_range_m: float = field(default=12.0, metadata=_num(0.0, 100.0, lo_open=True))
     """Farthest valid return the device measures (A1M8: 12 m). The contract's max_range_m may not exceed it."""
-    sample_rate_hz: float = field(default=2000.0, metadata=_num(0.0, lo_open=True))
+    sample_rate_hz: float = field(default=2000.0, metadata=_num(0.0, 100_000.0, lo_open=True))
     """Normal-mode samples per second (A1M8/A2M8: 2000)."""
-    scan_rate_hz: float = field(default=8.0, metadata=_num(0.0, lo_open=True))
+    scan_rate_hz: float = field(default=8.0, metadata=_num(0.0, 100.0, lo_open=True))
     """Expected revolutions per second before any is measured (recorded A1M8 units: 7.7-8.4)."""
-    min_samples_per_revolution: int = field(default=150, metadata=_num(1, integer=True))
+    min_samples_per_revolution: int = field(default=150, metadata=_num(1, MAX_SAMPLES, integer=True))
     """A complete revolution with fewer samples (zeros included) is implausible: rejected.
     A1M8 at 2 kHz: 10 Hz -> 200, 8 Hz -> 250, 5.5 Hz -> 364."""
-    max_samples_per_revolution: int = field(default=450, metadata=_num(1, integer=True))
+    max_samples_per_revolution: int = field(default=450, metadata=_num(1, MAX_SAMPLES, integer=True))
     """... or with more samples (two revolutions merged by a lost start flag read ~500)."""
-    max_angle_step_deg: float = field(default=30.0, metadata=_num(0.0, lo_open=True))
+    max_angle_step_deg: float = field(default=30.0, metadata=_num(0.0, 360.0, lo_open=True))
     """Largest plausible jump between consecutive sample angles (A1: about 1.4 deg plus the 4-9 deg
     triangulation offset swing); a larger one marks a corrupted sample and the revolution is rejected."""
+    angle_grid_tolerance_deg: float = field(default=1.5, metadata=_num(0.0, 30.0))
+    """Each sample's angle, less the triangulation offset its distance implies, must sit on the encoder's even
+    grid within this (emulator: within 0.25 deg); off it, the revolution is refused as corrupt
+    (runtime/lidar/integrity.py). 0 turns the check off; so does a profile without recorded beam geometry."""
+    bad_frame_holdoff_revolutions: int = field(default=8, metadata=_num(0, 1000, integer=True))
+    """After a frame fails its check bits (each flip they catch stands for ~12 they miss), this many
+    completed revolutions are refused as corrupt, across the stream's restart (docs/rplidar.md)."""
+    min_valid_returns: int = field(default=0, metadata=_num(0, 10000, integer=True))
+    """A complete revolution with fewer valid returns (distance > 0) is a `lidar_blind` stop; 0 = the device
+    profile's floor (runtime/lidar/profiles.py: 10% of a revolution's samples, 24 for an A1M8)."""
     read_interval_ms: float = field(default=2.0, metadata=_num(0.0, 100.0))
     """The reader takes bytes from the OS at most this often (fewer wake-ups than the driver's 1 ms loop;
     a sample may wait up to this long in the OS buffer before it is timestamped)."""
-    command_timeout_s: float = field(default=1.0, metadata=_num(0.0, lo_open=True))
+    command_timeout_s: float = field(default=1.0, metadata=_num(0.0, MAX_WAIT_S, lo_open=True))
     """Bound on every request/response exchange with the device (the driver's own loop has none)."""
-    silence_timeout_s: float = field(default=0.5, metadata=_num(0.0, lo_open=True))
+    silence_timeout_s: float = field(default=0.5, metadata=_num(0.0, MAX_WAIT_S, lo_open=True))
     """No byte for this long while scanning: the stream is restarted (STOP, health, SCAN)."""
-    restarts_before_reconnect: int = field(default=3, metadata=_num(1, integer=True))
+    restarts_before_reconnect: int = field(default=3, metadata=_num(1, 1000, integer=True))
     """Failed stream restarts in a row before the port is closed and a fresh driver object opened."""
-    backoff_initial_s: float = field(default=0.2, metadata=_num(0.0, lo_open=True))
-    backoff_max_s: float = field(default=2.0, metadata=_num(0.0, lo_open=True))
+    backoff_initial_s: float = field(default=0.2, metadata=_num(0.0, MAX_WAIT_S, lo_open=True))
+    backoff_max_s: float = field(default=2.0, metadata=_num(0.0, MAX_WAIT_S, lo_open=True))
     """Retry delays (doubling) while the device is missing or will not start."""
 
 
@@ -110,29 +147,33 @@ class BaseSettings:
 class SupervisorSettings:
     """The safety supervisor (runtime/supervisor.py); it never consults the network."""
 
-    stale_revolutions: float = field(default=2.0, metadata=_num(0.0, lo_open=True))
+    stale_revolutions: float = field(default=2.0, metadata=_num(0.0, 100.0, lo_open=True))
     """Stop when the newest revolution is older than this many revolution periods."""
-    stop_distance_m: float = field(default=0.28, metadata=_num(0.0))
-    """Stop when a valid return in the corridor of travel is nearer than this (from the lidar centre)."""
-    robot_radius_m: float = field(default=0.177, metadata=_num(0.0))
+    stop_distance_m: float = field(default=0.28, metadata=_num(0.0, 5.0))
+    """The clearance kept at standstill, from the lidar centre: the body's radius plus a margin. The
+    clearance a command needs grows from it with the speed (runtime/supervisor.py, `StoppingModel`)."""
+    base_decel_m_s2: float = field(default=0.0, metadata=_num(0.0, 20.0))
+    """The base's braking in the stopping distance (m/s^2); 0 = the base driver's own figure
+    (`BaseDriver.max_decel_m_s2`; Kobuki 1.0). Set it lower if something between slows the base's stops."""
+    robot_radius_m: float = field(default=0.177, metadata=_num(0.0, 5.0))
     """Half the corridor's width (TurtleBot 2 / Kobuki footprint) ..."""
-    side_margin_m: float = field(default=0.02, metadata=_num(0.0))
+    side_margin_m: float = field(default=0.02, metadata=_num(0.0, 5.0))
     """... plus this margin on each side."""
-    max_v_m_s: float = field(default=0.5, metadata=_num(0.0))
-    max_omega_rad_s: float = field(default=2.0, metadata=_num(0.0))
-    max_accel_m_s2: float = field(default=2.0, metadata=_num(0.0, lo_open=True))
+    max_v_m_s: float = field(default=0.5, metadata=_num(0.0, 10.0))
+    max_omega_rad_s: float = field(default=2.0, metadata=_num(0.0, 20.0))
+    max_accel_m_s2: float = field(default=2.0, metadata=_num(0.0, 100.0, lo_open=True))
     """Command-to-command change limit; twice the Kobuki's own ramp, so it bounds a runaway command
     without slowing the response the policy was trained with."""
-    max_alpha_rad_s2: float = field(default=10.0, metadata=_num(0.0, lo_open=True))
-    latency_budget_ms: float = field(default=50.0, metadata=_num(0.0, lo_open=True))
+    max_alpha_rad_s2: float = field(default=10.0, metadata=_num(0.0, 1000.0, lo_open=True))
+    latency_budget_ms: float = field(default=50.0, metadata=_num(0.0, 10_000.0, lo_open=True))
     """Decision latency budget: sample that completed the revolution -> command bytes written."""
-    overrun_limit: int = field(default=3, metadata=_num(1, integer=True))
+    overrun_limit: int = field(default=3, metadata=_num(1, 1_000_000, integer=True))
     """This many budget overruns in a row stop the robot (until a decision meets the budget again)."""
     shield: bool = True
     """When the network's choice would drive into the stop corridor, take its next-best action (by Q-value)
     whose corridor is clear instead of stopping; stop only when none is (a safety shield: the network still
     ranks the actions, the supervisor only vetoes). Counted in the report's `shield_overrides`."""
-    goal_radius_m: float = field(default=0.0, metadata=_num(0.0))
+    goal_radius_m: float = field(default=0.0, metadata=_num(0.0, 100.0))
     """Distance (by odometry) at which a goal counts as reached; 0 = 0.75 x the model contract's goal_radius_m
     (a margin for odometry error: the goal is judged by the true pose)."""
 
@@ -157,9 +198,12 @@ class DaemonConfig:
     exit_on_goal: bool = False
     report: str = ""
     record: str = ""
+    on_record_error: str = "continue"
+    """What a flight record that fails to write (disk full) does: 'continue' closes it, counts it in the
+    report and drives on; 'stop' stops the robot and exits cleanly (RECORD_ERROR_ACTIONS)."""
     log_level: str = "info"
-    startup_timeout_s: float = field(default=30.0, metadata=_num(0.0))
-    max_decisions: int = field(default=0, metadata=_num(0, integer=True))
+    startup_timeout_s: float = field(default=30.0, metadata=_num(0.0, MAX_STARTUP_S))
+    max_decisions: int = field(default=0, metadata=_num(0, MAX_DECISIONS, integer=True))
     """Exit 0 after this many decisions (0: run until signalled); for benchmarks and tests."""
     lidar: LidarSettings = field(default_factory=LidarSettings)
     base: BaseSettings = field(default_factory=BaseSettings)
@@ -197,14 +241,17 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     if path is not None:
         where = f"config {path}"
         try:
-            with open(path, "rb") as f:
-                data = tomllib.load(f)
-        except FileNotFoundError:
-            raise ConfigError(f"{where}: file not found") from None
+            text = read_bounded(path, MAX_CONFIG_BYTES, "MAX_CONFIG_BYTES").decode("utf-8")
+        except InputFileError as e:
+            raise ConfigError(f"{where}: {e}") from None
+        except UnicodeDecodeError as e:
+            raise ConfigError(f"{where}: not UTF-8 text (byte {e.start})") from None
+        try:
+            data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{where}: not valid TOML: {e}") from None
-        except OSError as e:
-            raise ConfigError(f"{where}: cannot read: {e.strerror or e}") from None
+        except (ValueError, RecursionError) as e:  # an integer too long to convert, arrays nested too deep
+            raise ConfigError(f"{where}: not valid TOML: {type(e).__name__}: {str(e)[:200]}") from None
     for key, value in (overrides or {}).items():
         if value is None:
             continue
@@ -256,11 +303,7 @@ def _coerce(f: dataclasses.Field, value: Any, where: str, name: str) -> Any:
     if name == "goals":
         return _goals(value, where)
     if name == "realtime.cpus":
-        if not isinstance(value, (list, tuple)) or not all(
-            isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in value
-        ):
-            raise ConfigError(f"{bad} must be a list of CPU numbers >= 0, got {value!r}")
-        return tuple(value)
+        return _cpus(value, where)
     if isinstance(default, bool):
         if not isinstance(value, bool):
             raise ConfigError(f"{bad} must be true or false, got {value!r}")
@@ -272,7 +315,9 @@ def _coerce(f: dataclasses.Field, value: Any, where: str, name: str) -> Any:
             raise ConfigError(f"{bad} must be one of {', '.join(LOG_LEVELS)}, got {value!r}")
         if name == "realtime.gc" and value not in GC_MODES:
             raise ConfigError(f"{bad} must be one of {', '.join(GC_MODES)}, got {value!r}")
-        return value.lower() if name == "log_level" else value
+        if name == "on_record_error" and value.lower() not in RECORD_ERROR_ACTIONS:
+            raise ConfigError(f"{bad} must be one of {', '.join(RECORD_ERROR_ACTIONS)}, got {value!r}")
+        return value.lower() if name in ("log_level", "on_record_error") else value
     if meta.get("kind") in ("int", "float"):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{bad} must be a number, got {value!r}")
@@ -290,9 +335,24 @@ def _coerce(f: dataclasses.Field, value: Any, where: str, name: str) -> Any:
             op = ">" if meta.get("lo_open") else ">="
             raise ConfigError(f"{bad} must be {op} {lo:g}, got {value!r}")
         if hi is not None and value > hi:
-            raise ConfigError(f"{bad} must be <= {hi:g}, got {value!r}")
+            raise ConfigError(f"{bad} must be <= {hi:g}, got {value:g}")
         return value
     raise ConfigError(f"{bad}: unsupported value {value!r}")  # pragma: no cover - every field is typed above
+
+
+def _cpus(value: Any, where: str) -> tuple[int, ...]:
+    """realtime.cpus: CPU numbers below MAX_CPU and below this machine's CPU count (sched_setaffinity
+    raises OverflowError for a huge one and EINVAL for one the machine lacks)."""
+    if not isinstance(value, (list, tuple)) or len(value) > MAX_CPU:
+        raise ConfigError(f"{where}: key 'realtime.cpus' must be a list of CPU numbers, got {value!r}")
+    n_cpus = min(os.cpu_count() or MAX_CPU, MAX_CPU)
+    for i, c in enumerate(value):
+        bad = f"{where}: key 'realtime.cpus[{i}]'"
+        if isinstance(c, bool) or not isinstance(c, int) or not 0 <= c < MAX_CPU:
+            raise ConfigError(f"{bad} must be a CPU number, 0 to {MAX_CPU - 1}, got {c!r}")
+        if c >= n_cpus:
+            raise ConfigError(f"{bad} is CPU {c}: this machine has {n_cpus} CPUs (0-{n_cpus - 1})")
+    return tuple(value)
 
 
 def _goals(value: Any, where: str) -> tuple[tuple[float, float], ...]:
@@ -323,11 +383,50 @@ def _check_cross(cfg: DaemonConfig, where: str) -> None:
         )
     if lid.backoff_initial_s > lid.backoff_max_s:
         raise ConfigError(f"{where}: key 'lidar.backoff_initial_s' must not exceed lidar.backoff_max_s")
+    if lid.min_valid_returns > lid.max_samples_per_revolution:
+        raise ConfigError(f"{where}: key 'lidar.min_valid_returns' ({lid.min_valid_returns}) must not exceed "
+                          f"lidar.max_samples_per_revolution ({lid.max_samples_per_revolution}): every "
+                          "revolution would be blind")
     if cfg.base.device and ":" not in cfg.base.device:
         raise ConfigError(
             f"{where}: key 'base.device' must be PROTOCOL:DEVICE (e.g. kobuki:/dev/ttyUSB1), "
             f"got {cfg.base.device!r}"
         )
+
+
+def check_output_paths(cfg: DaemonConfig, config_path: str | os.PathLike | None = None) -> None:
+    """Refuse a `report` or `record` that would overwrite an input (the model, the config file) or the other
+    output, or that exists and is not a regular file; ConfigError names both keys. Called before anything
+    is opened: the daemon writes a report even when the model fails to load."""
+    seen = [(key, os.fspath(p)) for key, p in (("model", cfg.model), ("config", config_path)) if p]
+    for key, path in (("report", cfg.report), ("record", cfg.record)):
+        if not path:
+            continue
+        try:
+            mode = os.stat(path).st_mode
+        except OSError:
+            mode = None  # not there yet (or unreachable: the writability check in prepare_run says which)
+        except ValueError:
+            raise ConfigError(f"key '{key}' ({path!r}) is not a usable path") from None
+        if mode is not None and not stat.S_ISREG(mode):
+            raise ConfigError(f"key '{key}' ({path}) exists and is not a regular file ({file_kind(mode)})")
+        for other_key, other in seen:
+            if _same_file(path, other):
+                raise ConfigError(
+                    f"keys '{key}' and '{other_key}' name the same file ({path}): an output may not be an "
+                    "input or the other output (it would be overwritten)"
+                )
+        seen.append((key, path))
+
+
+def _same_file(a: str, b: str) -> bool:
+    """The same path after symbolic links and '..', or, when both exist, the same inode (a hard link)."""
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except (OSError, ValueError):
+        return False
 
 
 def parse_goal(text: str) -> tuple[float, float]:

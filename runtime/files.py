@@ -16,11 +16,15 @@ import os
 import stat
 from typing import BinaryIO
 
-__all__ = ["InputFileError", "open_regular", "read_bounded", "describe_size"]
+__all__ = ["InputFileError", "InputFileMissing", "open_regular", "read_bounded", "describe_size", "file_kind"]
 
 
 class InputFileError(ValueError):
     """An input path that is missing, unreadable, not a regular file or too large (the reason, no path)."""
+
+
+class InputFileMissing(InputFileError):
+    """The path names nothing (a caller may suggest what it expected instead)."""
 
 
 _KINDS = (
@@ -32,20 +36,21 @@ _KINDS = (
 )
 
 
-def _kind(mode: int) -> str:
+def file_kind(mode: int) -> str:
+    """What a stat mode is, for messages: 'a directory', 'a FIFO', ..."""
     return next((name for test, name in _KINDS if test(mode)), "not a plain file")
 
 
 def _refuse_irregular(mode: int) -> None:
     if not stat.S_ISREG(mode):
-        raise InputFileError(f"not a regular file ({_kind(mode)})")
+        raise InputFileError(f"not a regular file ({file_kind(mode)})")
 
 
 def _call(fn, *args):
     try:
         return fn(*args)
     except FileNotFoundError:
-        raise InputFileError("file not found") from None
+        raise InputFileMissing("file not found") from None
     except OSError as e:
         raise InputFileError(f"cannot read: {e.strerror or e}") from None
     except ValueError as e:  # an embedded NUL byte (a TOML string can hold one)

@@ -29,6 +29,8 @@ from pathlib import Path
 import numpy as np
 import tomllib
 
+from runtime.files import InputFileError, InputFileMissing, read_bounded
+
 __all__ = [
     "Box",
     "Cylinder",
@@ -39,6 +41,10 @@ __all__ = [
     "parse_world",
     "random_world",
 ]
+
+
+MAX_WORLD_BYTES = 4 << 20
+"""Largest world file read (the paper world is ~0.5 kB); a bigger file, a device or a FIFO is refused unread."""
 
 
 class WorldError(ValueError):
@@ -210,11 +216,13 @@ def load_world(spec: str | Path) -> World:
         return random_world(seed)
     path = Path(s)
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
+        text = read_bounded(path, MAX_WORLD_BYTES, "MAX_WORLD_BYTES").decode("utf-8")
+    except InputFileMissing:
         raise WorldError(f"{path}: world file not found (use 'paper', 'random:SEED' or a TOML file)") from None
-    except (OSError, UnicodeDecodeError) as e:
+    except InputFileError as e:
         raise WorldError(f"{path}: cannot read world file: {e}") from None
+    except UnicodeDecodeError as e:
+        raise WorldError(f"{path}: cannot read world file: not UTF-8 text (byte {e.start})") from None
     return parse_world(text, str(path), name=path.stem)
 
 

@@ -90,3 +90,29 @@ def test_sample_free_pose_is_seeded():
     a = w.sample_free_pose(np.random.default_rng(3), 0.4)
     b = w.sample_free_pose(np.random.default_rng(3), 0.4)
     assert a == b and -math.pi <= a[2] <= math.pi
+
+
+def test_a_world_path_that_is_not_a_regular_file_is_refused_unread(tmp_path):
+    # before: /dev/zero was read until memory ran out, and a FIFO blocked the open until a writer came
+    import os
+
+    with pytest.raises(WorldError, match=r"/dev/zero: cannot read world file: not a regular file \(a character dev"):
+        load_world("/dev/zero")
+    fifo = tmp_path / "w.toml"
+    os.mkfifo(fifo)
+    with pytest.raises(WorldError, match=r"not a regular file \(a FIFO\)"):
+        load_world(fifo)
+    with pytest.raises(WorldError, match="world file not found"):
+        load_world(tmp_path / "absent.toml")
+
+
+def test_a_world_file_over_the_size_limit_is_refused(tmp_path):
+    from sim.world.world import MAX_WORLD_BYTES
+
+    big = tmp_path / "big.toml"
+    big.write_text("[room]\nwidth = 4.0\nheight = 4.0\n" + "# padding\n" * (MAX_WORLD_BYTES // 10))
+    with pytest.raises(WorldError, match=r"larger than 4 MiB \(MAX_WORLD_BYTES\)"):
+        load_world(big)
+    (tmp_path / "bin.toml").write_bytes(b"[room]\nwidth = 4.0\n\xff\n")
+    with pytest.raises(WorldError, match="not UTF-8 text"):
+        load_world(tmp_path / "bin.toml")
