@@ -18,7 +18,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -106,6 +106,9 @@ class ClosedLoopResult:
     workdir: Path
     lidar_path: str = ""
     base_path: str = ""
+    stop_sent_s: float | None = None
+    """Seconds after the daemon's start at which this harness sent it SIGTERM (stop_after_s or timeout_s);
+    None if the daemon ended the run by itself (an emulator that exits first counts as a stop sent then)."""
 
     @property
     def goals_reached(self) -> int:
@@ -129,11 +132,15 @@ def run_closed_loop(
     exit_on_goal: bool = True,
     stop_after_s: float | None = None,
     on_progress=None,
+    on_tick: Callable[[subprocess.Popen, float], None] | None = None,
 ) -> ClosedLoopResult:
     """Start the emulators and the daemon, wait for the daemon to finish (or time out), return the truth.
 
     goals_world are world-frame points; the daemon gets them in its odometry frame. stop_after_s sends the
-    daemon SIGTERM after that much wall time (for fault drills that do not end on the goal).
+    daemon SIGTERM after that much wall time (for fault drills that do not end on the goal). on_progress gets
+    each line the daemon writes on stderr (from a reader thread); on_tick(daemon, seconds since its start) is
+    called about every 50 ms while the daemon runs, from this thread, until this harness sends SIGTERM (the
+    soak benchmark samples /proc there, and not the shutdown).
     """
     work = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="lidarpilot-loop-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -154,6 +161,7 @@ def run_closed_loop(
     threading.Thread(target=lambda: emu_err.extend(emu.stderr), daemon=True).start()
     daemon = None
     daemon_err: list[str] = []
+    stop_sent_s = None
     try:
         first = read_first_line(emu, 30.0)
         paths = json.loads(first)
@@ -176,16 +184,22 @@ def run_closed_loop(
                     on_progress(line.rstrip())
 
         threading.Thread(target=pump, daemon=True).start()
-        deadline = time.monotonic() + timeout_s
-        stop_at = time.monotonic() + stop_after_s if stop_after_s else None
+        t_daemon = time.monotonic()
+        deadline = t_daemon + timeout_s
+        stop_at = t_daemon + stop_after_s if stop_after_s else None
         while daemon.poll() is None and time.monotonic() < deadline:
             if stop_at and time.monotonic() >= stop_at:
                 daemon.send_signal(signal.SIGTERM)
+                stop_sent_s = time.monotonic() - t_daemon
                 stop_at = None
             if emu.poll() is not None:
                 break
+            if on_tick is not None and stop_sent_s is None:
+                on_tick(daemon, time.monotonic() - t_daemon)
             time.sleep(0.05)
         if daemon.poll() is None:
+            if stop_sent_s is None:
+                stop_sent_s = time.monotonic() - t_daemon
             daemon.send_signal(signal.SIGTERM)
             try:
                 daemon.wait(10)
@@ -218,6 +232,7 @@ def run_closed_loop(
         workdir=work,
         lidar_path=paths.get("lidar", "") if "paths" in locals() else "",
         base_path=paths.get("base", "") if "paths" in locals() else "",
+        stop_sent_s=stop_sent_s,
     )
 
 
