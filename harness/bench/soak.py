@@ -147,15 +147,16 @@ def read_proc(pid: int) -> dict | None:
     rest = stat[stat.rindex(")") + 2:].split()  # fields 3.. (comm may hold spaces)
     return {
         "rss_mb": int(fields["VmRSS"].split()[0]) / 1024.0,
+        "rss_anon_mb": int(fields.get("RssAnon", "0 kB").split()[0]) / 1024.0,  # heap: where a leak shows
         "cpu_s": (int(rest[11]) + int(rest[12])) / CLK_TCK,  # utime, stime: fields 14, 15
         "fds": fds,
         "threads": int(fields["Threads"]),
     }
 
 
-def rss_slope_mb_h(samples: list[dict], warmup_s: float) -> float | None:
-    """Least-squares slope of RSS over time after warmup_s, MB per hour (None with fewer than 3 samples)."""
-    pts = [(s["t_s"] / 3600.0, s["rss_mb"]) for s in samples if s["t_s"] >= warmup_s]
+def rss_slope_mb_h(samples: list[dict], warmup_s: float, key: str = "rss_mb") -> float | None:
+    """Least-squares slope of RSS (or another key) after warmup_s, MB per hour (None with under 3 samples)."""
+    pts = [(s["t_s"] / 3600.0, s[key]) for s in samples if s["t_s"] >= warmup_s]
     if len(pts) < 3:
         return None
     t, r = np.array(pts).T
@@ -271,6 +272,7 @@ def summarize(res: ClosedLoopResult, samples: list[dict], *, run_s: float, warmu
     after = [s for s in samples if s["t_s"] >= warmup_s]
     warm = after or samples  # a run shorter than its warm-up: every sample
     slope = rss_slope_mb_h(samples, warmup_s)
+    anon = rss_slope_mb_h(samples, warmup_s, "rss_anon_mb") if all("rss_anon_mb" in s for s in samples) else None
 
     def span(key: str) -> dict:
         vals = [s[key] for s in warm]
@@ -300,6 +302,7 @@ def summarize(res: ClosedLoopResult, samples: list[dict], *, run_s: float, warmu
                    "last": samples[-1]["rss_mb"] if samples else None,
                    "max": max((s["rss_mb"] for s in samples), default=None)},
         "rss_slope_mb_h": None if slope is None else round(slope, 3),
+        "rss_anon_slope_mb_h": None if anon is None else round(anon, 3),
         "fds": fds, "threads": threads,
         "cpu_share_mean": None if cpu is None else round(cpu, 4),
         "collisions": res.truth.collisions,
@@ -328,7 +331,8 @@ def _print_summary(s: dict) -> None:
           f"every {s['sample_s']:g} s, warm-up {s['warmup_s']:g} s")
     print(f"  RSS              {fmt(r['first'], '.1f')} MB first, {fmt(r['at_warmup'], '.1f')} MB after warm-up, "
           f"{fmt(r['last'], '.1f')} MB last, {fmt(r['max'], '.1f')} MB max; slope after warm-up "
-          f"{fmt(s['rss_slope_mb_h'], '+.3f')} MB/h")
+          f"{fmt(s['rss_slope_mb_h'], '+.3f')} MB/h (anonymous pages alone "
+          f"{fmt(s['rss_anon_slope_mb_h'], '+.3f')} MB/h)")
     for key in ("fds", "threads"):
         d = s[key]
         print(f"  {key:<16} {d['min']}..{d['max']} after warm-up, median {fmt(d['median'], 'g')} "

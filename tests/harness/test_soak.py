@@ -55,7 +55,7 @@ def test_read_proc_counts_this_process_and_sees_a_new_fd_and_thread():
     stop.set()
     th.join()
     assert during["fds"] == before["fds"] + 1 and during["threads"] == before["threads"] + 1
-    assert during["rss_mb"] > 1.0 and during["cpu_s"] > 0.0
+    assert during["rss_mb"] > during["rss_anon_mb"] > 1.0 and during["cpu_s"] > 0.0
     assert f.closed and read_proc(2**22 + 12345) is None  # no such pid
 
 
@@ -113,6 +113,7 @@ def test_a_short_soak_runs_end_to_end(tmp_path):
     assert s["decisions"] > 0 and s["latency_ms"]["p50"] > 0
     assert s["fds"]["min"] >= 4 and s["threads"]["min"] >= 2  # stdio + two devices; main + device I/O
     assert 20.0 < s["rss_mb"]["last"] < 1000.0 and s["rss_slope_mb_h"] is not None
+    assert s["rss_anon_slope_mb_h"] is not None and all(0 < x["rss_anon_mb"] < x["rss_mb"] for x in s["samples"])
     assert 0.0 < s["cpu_share_mean"] < 2.0
     assert {"lidar-corrupt", "lidar-drop"} <= set(s["faults_injected"])
     assert set(s["targets"]) == {"rss_slope_under_1_mb_h", "fds_flat", "threads_flat", "no_collisions"}
