@@ -26,6 +26,7 @@ from runtime.config import (
     load_config,
     parse_goal,
 )
+from tests.fifo import error_from_call_on_fifo
 
 FULL = """
 model = "m.onnx"
@@ -242,8 +243,8 @@ def test_config_dev_zero_and_a_fifo_are_refused_without_reading(tmp_path):
         load_config("/dev/zero")
     fifo = tmp_path / "c.toml"
     os.mkfifo(fifo)
-    with pytest.raises(ConfigError, match=r"not a regular file \(a FIFO\)"):
-        load_config(fifo)
+    e = error_from_call_on_fifo(lambda: load_config(fifo), fifo)
+    assert isinstance(e, ConfigError) and str(e) == f"config {fifo}: not a regular file (a FIFO)"
     with pytest.raises(ConfigError, match=r"not a regular file \(a directory\)"):
         load_config(tmp_path)
 

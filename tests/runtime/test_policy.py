@@ -6,7 +6,6 @@ import json
 import os
 import resource
 import subprocess
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +17,7 @@ from harness.closed_loop import lidarpilot_cmd
 from runtime.config import LidarSettings, SupervisorSettings
 from runtime.contract import ActionTable, ContractError, ObservationSpec, PolicyContract
 from runtime.policy import MAX_MODEL_BYTES, NonFiniteOutput, Policy, PolicyError, check_contract
+from tests.fifo import error_from_call_on_fifo
 from tests.policy_models import make_mlp_model
 
 LIDAR = LidarSettings(device="/dev/null")
@@ -177,23 +177,8 @@ def test_a_fifo_is_refused_without_blocking(tmp_path):
     # before: open() blocked until a writer came (forever, here)
     fifo = tmp_path / "model.onnx"
     os.mkfifo(fifo)
-    outcome: list[BaseException | None] = []
-
-    def load():
-        try:
-            Policy.load(fifo, LIDAR)
-            outcome.append(None)
-        except BaseException as e:  # noqa: BLE001 - handed to the test thread
-            outcome.append(e)
-
-    t = threading.Thread(target=load, daemon=True)
-    t.start()
-    t.join(timeout=30)
-    if t.is_alive():  # release the blocked open so that the thread ends
-        os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
-        t.join(timeout=30)
-        pytest.fail("Policy.load blocked on a FIFO")
-    assert isinstance(outcome[0], PolicyError) and "not a regular file (a FIFO)" in str(outcome[0])
+    e = error_from_call_on_fifo(lambda: Policy.load(fifo, LIDAR), fifo)
+    assert isinstance(e, PolicyError) and "not a regular file (a FIFO)" in str(e)
 
 
 def test_a_directory_and_a_device_are_refused(tmp_path):

@@ -98,10 +98,12 @@ def test_a_world_path_that_is_not_a_regular_file_is_refused_unread(tmp_path):
 
     with pytest.raises(WorldError, match=r"/dev/zero: cannot read world file: not a regular file \(a character dev"):
         load_world("/dev/zero")
+    from tests.fifo import error_from_call_on_fifo
+
     fifo = tmp_path / "w.toml"
     os.mkfifo(fifo)
-    with pytest.raises(WorldError, match=r"not a regular file \(a FIFO\)"):
-        load_world(fifo)
+    e = error_from_call_on_fifo(lambda: load_world(fifo), fifo)
+    assert isinstance(e, WorldError) and "not a regular file (a FIFO)" in str(e)
     with pytest.raises(WorldError, match="world file not found"):
         load_world(tmp_path / "absent.toml")
 
