@@ -393,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
     except (WorldError, OSError) as e:
         ap.error(f"--world {args.world!r}: {e}")
     n_kinds = sum(1 for k in KINDS if k not in START_ONLY)
-    every_s = args.fault_every_s or min(25.0, max(10.0, run_s / (n_kinds + 1)))
+    every_s = args.fault_every_s or min(25.0, max(10.0, math.floor(run_s / (n_kinds + 1) * 10) / 10))
     warmup_s = args.warmup_s if args.warmup_s is not None else min(every_s * n_kinds + args.fault_s, run_s / 2)
     faults = fault_schedule(run_s, every_s, args.fault_s)
     work = Path(tempfile.mkdtemp(prefix="lidarpilot-bench-soak-"))
