@@ -101,9 +101,11 @@ class LidarSettings:
     """Nearest valid return the device measures (A1M8: 0.15 m). The contract's min_range_m may not be below it."""
     max_range_m: float = field(default=12.0, metadata=_num(0.0, 100.0, lo_open=True))
     """Farthest valid return the device measures (A1M8: 12 m). The contract's max_range_m may not exceed it."""
-    sample_rate_hz: float = field(default=2000.0, metadata=_num(0.0, 100_000.0, lo_open=True))
-    """Normal-mode samples per second (A1M8/A2M8: 2000)."""
-    scan_rate_hz: float = field(default=8.0, metadata=_num(0.0, 100.0, lo_open=True))
+    sample_rate_hz: float = field(default=2000.0, metadata=_num(100.0, 100_000.0))
+    """Normal-mode samples per second (A1M8/A2M8: 2000). It bounds the measured revolution period
+    (max_samples_per_revolution / this), and so how long a revolution stays fresh: a rate near 0 would make
+    that bound huge (inf for a denormal), so no lidar is slower than 100 samples/s here."""
+    scan_rate_hz: float = field(default=8.0, metadata=_num(1.0, 100.0))
     """Expected revolutions per second before any is measured (recorded A1M8 units: 7.7-8.4)."""
     min_samples_per_revolution: int = field(default=150, metadata=_num(1, MAX_SAMPLES, integer=True))
     """A complete revolution with fewer samples (zeros included) is implausible: rejected.

@@ -13,6 +13,10 @@ the supervisor counts overruns of the budget.
 
 Exit codes: 0 normal (signal, --exit-on-goal, --max-decisions), 3 a device did not come up within
 startup_timeout_s, 1 an unexpected error. A report is written on every exit (docs/runtime.md "Report").
+
+Every exit stops the robot: zero velocity to the base first, then the lidar's scan and motor. A stop asked for
+before start-up (a signal while the policy loaded) still opens both devices, only to stop them: the base
+gets its zero (waited for at most DEVICE_STOP_TIMEOUT_S), the lidar STOP and motor off; nothing drives.
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ import numpy as np
 
 from firmware_bridge.base import BaseDriver, BaseState
 from runtime.atomic import write_json_atomic
-from runtime.config import DaemonConfig
+from runtime.config import DaemonConfig, LidarSettings
 from runtime.latency import LatencyHistogram
 from runtime.lidar.reader import LidarReader
 from runtime.observation import build_observation
@@ -59,10 +63,35 @@ goal is judged by where the robot truly is, and the daemon only knows odometry (
 WARM_UP_DECISIONS = 5
 MAX_WAIT_S = 0.05
 """Longest sleep of the loop between events: how soon a base fault or a stop request is noticed."""
+DEVICE_STOP_TIMEOUT_S = 2.0
+"""On exit, how long a device that is not open (yet) is waited for to take its stop: the base's zero, the
+lidar's STOP and motor off when the reader did not send them. Then it is given up, with a warning."""
 
 
 class StartupError(RuntimeError):
     """A device did not come up in time (exit 3)."""
+
+
+def stop_lidar_motor(settings: LidarSettings, timeout_s: float = DEVICE_STOP_TIMEOUT_S) -> bool:
+    """Open the lidar only to stop it (STOP, motor off, DTR kept on close: runtime/lidar/device.py
+    `Device.shutdown`), on a thread given up after timeout_s. True if the motor was stopped; never raises."""
+    from runtime.lidar.device import Device
+
+    done: list[bool] = []
+
+    def stop() -> None:
+        try:
+            done.append(Device.open(settings).shutdown())
+        except Exception as e:  # a missing or broken device: nothing more can be done from here
+            log.warning("lidar %s: cannot stop the motor on exit: %s", settings.device, e)
+            done.append(False)
+
+    th = threading.Thread(target=stop, name="lidar-stop", daemon=True)
+    th.start()
+    th.join(timeout_s)
+    if not done:
+        log.warning("lidar %s: no answer to STOP / motor off within %g s: given up", settings.device, timeout_s)
+    return bool(done and done[0])
 
 
 def process_age_s() -> float:
@@ -105,12 +134,18 @@ class Daemon:
         base_factory: Callable[[str], BaseDriver] | None = None,
         reader_factory: Callable[..., LidarReader] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        lidar_stopper: Callable[[LidarSettings, float], bool] = stop_lidar_motor,
     ):
         self.cfg = config
         self.policy = policy
         self.contract = policy.contract
         self._base_factory = base_factory
         self._reader_factory = reader_factory
+        self._lidar_stopper = lidar_stopper
+        self._stop_only = False
+        """Stopped before start-up: the devices are opened only to stop them."""
+        self._lidar_motor_stopped: bool | None = None
+        """Whether the motor was stopped here on exit (None: left to the reader)."""
         self._clock = clock
         self._t_start = clock()
         self._age_at_start = process_age_s()
@@ -147,7 +182,8 @@ class Daemon:
 
     # -- control -----------------------------------------------------------------------------------
     def request_stop(self, reason: str) -> None:
-        """Ask the loop to stop the robot and exit (safe from a signal handler: it only sets a flag)."""
+        """Ask the loop to stop the robot and exit (safe from a signal handler: it only sets a flag). Asked
+        before `run()`, the run only stops the devices."""
         if self._stop_request is None:
             self._stop_request = reason
 
@@ -187,9 +223,22 @@ class Daemon:
             with contextlib.suppress(NonFiniteOutput):  # judged on real data; this only exercises the path
                 self.policy.act(obs)
 
+    def _open_base(self) -> BaseDriver:
+        base_factory = self._base_factory
+        if base_factory is None:
+            from firmware_bridge.factory import open_base as base_factory
+        return base_factory(self.cfg.base.device)
+
     def _start_devices(self) -> None:
         cfg = self.cfg
-        self._warm_up()
+        if self._stop_request is None:
+            self._warm_up()
+        if self._stop_request is not None:  # before any device was opened: open them only to stop them
+            self.exit_reason = f"{self._stop_request} before start-up"
+            log.info("%s: stopping the base and the lidar, then exiting", self.exit_reason)
+            self._stop_only = True
+            self.base = self._open_base()
+            return
         if cfg.record:
             self.recorder = FlightRecorder(cfg.record, {
                 "model": getattr(self.policy, "describe", lambda: {})(),
@@ -197,15 +246,12 @@ class Daemon:
                 "config": cfg.to_dict(),
             })
             self._check_record()
-        base_factory = self._base_factory
-        if base_factory is None:
-            from firmware_bridge.factory import open_base as base_factory
         rt = cfg.realtime
         if rt.enabled or rt.cpus:
             # before the I/O threads start: on Linux a new thread inherits its creator's policy and affinity,
             # so the lidar reader and the base's I/O thread get them too, not only the control loop
             self.realtime_warnings = config_realtime_process(rt.priority if rt.enabled else None, rt.cpus)
-        self.base = base_factory(cfg.base.device)
+        self.base = self._open_base()
         reader_factory = self._reader_factory or (lambda s, on_change: LidarReader(s, on_change=on_change).start())
         self.reader = reader_factory(cfg.lidar, self._wake.set)
         deadline = self._clock() + cfg.startup_timeout_s
@@ -382,7 +428,7 @@ class Daemon:
         """Stop the base, stop the lidar motor, close both, close the record. Never raises."""
         if self.base is not None:
             try:
-                self.base.stop()
+                self._stop_base()
                 self._last_pose = self.base.pose()
             except Exception as e:  # a broken link must not keep the lidar motor running
                 log.warning("base stop on exit failed: %s", e)
@@ -391,6 +437,9 @@ class Daemon:
                 self.reader.close()
             except Exception as e:
                 log.warning("lidar close failed: %s", e)
+        if self._stop_only or (self.reader is not None and not getattr(self.reader, "motor_stopped_on_exit", True)):
+            # the reader never had the port open (a stop before start-up, or while it waited for the device)
+            self._lidar_motor_stopped = self._lidar_stopper(self.cfg.lidar, DEVICE_STOP_TIMEOUT_S)
         if self.base is not None:
             try:
                 self.base.close()
@@ -401,6 +450,17 @@ class Daemon:
             self._check_record()
         self.gc.stop()
         self._t_end = self._clock()
+
+    def _stop_base(self) -> None:
+        """Zero velocity, written: a driver whose port is not open yet (just started) is given up to
+        DEVICE_STOP_TIMEOUT_S to open it (wall clock: this runs once, at exit)."""
+        deadline = time.monotonic() + DEVICE_STOP_TIMEOUT_S
+        while self.base.stop() is None:
+            if time.monotonic() >= deadline:
+                log.warning("base %s: zero velocity not written within %g s (port not open): given up",
+                            self.cfg.base.device, DEVICE_STOP_TIMEOUT_S)
+                return
+            time.sleep(0.02)
 
     # -- report ------------------------------------------------------------------------------------
     def report(self) -> dict[str, Any]:
@@ -457,13 +517,20 @@ class Daemon:
             "peak_rss_mb": round(peak_rss_mb(), 1),
             "clamped_commands": sup.clamps,
             "shield_overrides": sup.shield_overrides,
-            "lidar": None if self.reader is None else self.reader.stats(),
+            "lidar": self._lidar_stats(),
             "base": base_info,
             "policy": getattr(self.policy, "describe", lambda: {})(),
             "realtime_warnings": self.realtime_warnings,
             "gc_collections": self.gc.collections,
             "record": self._record_stats(),
         }
+
+    def _lidar_stats(self) -> dict[str, Any] | None:
+        stats = None if self.reader is None else self.reader.stats()
+        if self._lidar_motor_stopped is not None:  # stopped here, not by the reader
+            stats = stats or {"device": self.cfg.lidar.device}
+            stats["motor_stopped_on_exit"] = self._lidar_motor_stopped
+        return stats
 
     def _record_stats(self) -> dict[str, Any] | None:
         if self.recorder is not None:

@@ -90,11 +90,14 @@ class LiveLoop:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def close(self) -> None:
+    def _kill_running(self) -> None:
         for d in getattr(self, "daemons", []):
             if d.proc.poll() is None:
                 d.proc.kill()
                 d.proc.wait()
+
+    def close(self) -> None:
+        self._kill_running()
         if self.emu.poll() is None:
             self.emu.send_signal(signal.SIGTERM)
             try:
@@ -105,7 +108,9 @@ class LiveLoop:
 
     def start(self, model: Path, *, name: str = "d", args: Sequence[str] = (), env: dict | None = None,
               preexec_fn: Callable[[], None] | None = None, record: bool = False) -> Daemon:
-        """Start a daemon against the emulator (goal: GOAL_WORLD in its odometry frame at START)."""
+        """Start a daemon against the emulator (goal: GOAL_WORLD in its odometry frame at START); one left
+        running by a test that failed is killed first (they would share the devices)."""
+        self._kill_running()
         report = self.work / f"{name}.report.json"
         rec = self.work / f"{name}.record.jsonl" if record else None
         gx, gy = world_to_odom(START, GOAL_WORLD)

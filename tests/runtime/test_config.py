@@ -335,3 +335,15 @@ def test_record_equal_to_model_through_the_cli_leaves_the_model_intact(tmp_path)
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("lidarpilot run: error: ") and "'model'" in lines[0], r.stderr
         assert hashlib.sha256(model.read_bytes()).hexdigest() == before
+
+
+@pytest.mark.parametrize("text,key", [
+    ("[lidar]\nsample_rate_hz = 5e-324", "lidar.sample_rate_hz"),
+    ("[lidar]\nsample_rate_hz = 0.001", "lidar.sample_rate_hz"),
+    ("[lidar]\nscan_rate_hz = 1e-300", "lidar.scan_rate_hz"),
+])
+def test_rates_near_zero_are_refused(tmp_path, text, key):
+    # before: accepted; the revolution period's bound max_samples / sample_rate_hz became huge (inf for a
+    # denormal rate), and with it the time a revolution stays fresh: the stale-scan stop could never fire
+    with pytest.raises(ConfigError, match=re.escape(f"key '{key}' must be >=")):
+        load_config(write(tmp_path, text))

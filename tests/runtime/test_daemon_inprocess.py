@@ -11,6 +11,8 @@ import dataclasses
 import json
 import logging
 import math
+import os
+import threading
 import tracemalloc
 from collections import Counter
 
@@ -18,6 +20,7 @@ import numpy as np
 import pytest
 
 from firmware_bridge.base import BaseDriver, BaseState
+from runtime import daemon as daemon_mod
 from runtime.config import BaseSettings, DaemonConfig, LidarSettings, RealtimeSettings, SupervisorSettings
 from runtime.daemon import Daemon
 from runtime.lidar.reader import LidarUpdate
@@ -502,3 +505,53 @@ class BrokenJson:
 
     def __str__(self) -> str:
         raise ValueError("cannot encode")
+
+
+def test_a_stop_asked_before_run_opens_the_devices_only_to_stop_them(goal_model):
+    r = Rig(goal_model)
+    stopped = []
+    r.daemon._lidar_stopper = lambda settings, timeout_s: stopped.append(settings.device) or True
+    r.daemon.request_stop("stopped by SIGHUP")  # what a signal during the policy's load leaves
+    assert r.daemon.run() == 0
+    rep = r.report()
+    assert rep["exit_code"] == 0 and rep["exit_reason"] == "stopped by SIGHUP before start-up"
+    assert rep["decisions"] == 0 and rep["commands_sent"] == 0
+    assert [c[:3] for c in r.base.commands] == [("stop", 0.0, 0.0)] and r.base.closed
+    assert r.reader is None, "no reader: nothing to drive on"
+    assert stopped == ["scripted"] and rep["lidar"] == {"device": "scripted", "motor_stopped_on_exit": True}
+
+
+def test_on_exit_a_base_whose_port_is_not_open_yet_is_waited_for_then_given_up(goal_model, monkeypatch, caplog):
+    monkeypatch.setattr(daemon_mod, "DEVICE_STOP_TIMEOUT_S", 0.3)
+    r = Rig(goal_model)
+    r.daemon._lidar_stopper = lambda settings, timeout_s: True
+    r.base.set(alive=False)  # stop() writes nothing: the port is not open
+    opens = threading.Timer(0.1, lambda: r.base.set(alive=True))
+    opens.start()
+    r.daemon.request_stop("stopped by SIGTERM")
+    assert r.daemon.run() == 0
+    assert len(r.base.commands) > 1 and r.base.st.alive, "retried until the zero was written"
+    r2 = Rig(goal_model)
+    r2.daemon._lidar_stopper = lambda settings, timeout_s: True
+    r2.base.set(alive=False)
+    r2.daemon.request_stop("stopped by SIGTERM")
+    with caplog.at_level(logging.WARNING, logger="lidarpilot"):
+        assert r2.daemon.run() == 0
+    assert any("zero velocity not written within 0.3 s" in x.getMessage() for x in caplog.records)
+    assert r2.report()["exit_reason"] == "stopped by SIGTERM before start-up"
+
+
+def test_stop_lidar_motor_sends_stop_and_motor_off_over_a_real_pty_and_gives_up_on_a_missing_one(tmp_path, caplog):
+    master, slave = os.openpty()
+    try:
+        assert daemon_mod.stop_lidar_motor(LidarSettings(device=os.ttyname(slave)), 2.0)
+        sent = os.read(master, 4096)
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert sent.startswith(bytes([0xA5, 0x25])), sent.hex()  # STOP
+    pwm0 = bytes([0xA5, 0xF0, 0x02, 0x00, 0x00])  # SET_MOTOR_PWM 0, then its checksum
+    assert pwm0 + bytes([0xA5 ^ 0xF0 ^ 0x02]) in sent, sent.hex()
+    with caplog.at_level(logging.WARNING, logger="lidarpilot"):
+        assert daemon_mod.stop_lidar_motor(LidarSettings(device=str(tmp_path / "absent")), 2.0) is False
+    assert any("cannot stop the motor" in x.getMessage() for x in caplog.records)
