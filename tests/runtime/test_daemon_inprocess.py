@@ -460,11 +460,6 @@ def test_latency_state_does_not_grow_with_decisions(rig):
     assert rig.report()["latency_ms"]["n"] == 420
 
 
-def _with_record_error_mode(cfg: DaemonConfig, mode: str) -> None:
-    """Set on_record_error on a (frozen) config, whether or not DaemonConfig has the field yet."""
-    object.__setattr__(cfg, "on_record_error", mode)
-
-
 def test_a_record_that_cannot_be_written_is_closed_and_counted_and_the_robot_drives_on(goal_model, caplog):
     r = Rig(goal_model, record="/dev/full")  # every write: ENOSPC, a full disk
     with caplog.at_level(logging.ERROR, logger="lidarpilot"):
@@ -479,8 +474,7 @@ def test_a_record_that_cannot_be_written_is_closed_and_counted_and_the_robot_dri
 
 
 def test_on_record_error_stop_ends_the_run_cleanly_with_the_reason(goal_model):
-    r = Rig(goal_model, record="/dev/full")
-    _with_record_error_mode(r.cfg, "stop")
+    r = Rig(goal_model, record="/dev/full", on_record_error="stop")
     assert r.daemon.run() == 0
     rep = r.report()
     assert rep["exit_code"] == 0 and rep["exit_reason"].startswith("on_record_error: flight record /dev/full")

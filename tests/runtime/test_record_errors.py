@@ -5,7 +5,6 @@ limited); the kernel refuses the write, nothing is mocked."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import resource
 import signal
@@ -14,7 +13,6 @@ import subprocess
 import pytest
 
 from harness.closed_loop import lidarpilot_cmd
-from runtime.config import DaemonConfig
 from runtime.contract import PolicyContract
 from runtime.record import read_record
 from tests.policy_models import make_goal_seeking_model, make_mlp_model
@@ -58,8 +56,6 @@ def test_a_record_that_hits_the_size_limit_is_closed_and_counted_and_the_run_goe
     assert tmp_files(tmp_path) == []
 
 
-@pytest.mark.skipif("on_record_error" not in {f.name for f in dataclasses.fields(DaemonConfig)},
-                    reason="runtime/config.py has no on_record_error key yet")
 def test_on_record_error_stop_stops_the_robot_and_exits_0_with_the_reason(model, tmp_path):
     cfg = tmp_path / "c.toml"
     cfg.write_text('on_record_error = "stop"\n')
