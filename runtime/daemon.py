@@ -311,7 +311,7 @@ class Daemon:
             return None
         base_state = base.state()
         self._track_base(base_state)
-        view = LidarView(reader.state, reader.generation, reader.revolution_period_s)
+        view = LidarView.of(reader, self.cfg.lidar)
         stop = sup.watch(now, view, None if upd is None else upd.revolution,
                          None if upd is None else upd.generation, base_state)
         if stop is not None:
@@ -355,7 +355,7 @@ class Daemon:
         t_policy = self._clock()
         base_state = base.state()
         self._track_base(base_state)
-        view = LidarView(reader.state, reader.generation, reader.revolution_period_s)
+        view = LidarView.of(reader, self.cfg.lidar)
         verdict = sup.decide(t_policy, view, rev, upd.generation, base_state, proposed,
                              goal_reached=goals is not None and goals.at_goal,
                              alternatives=alternatives)

@@ -10,7 +10,8 @@ are the base faults: after one clears, only a revolution completed later may dri
 revolution is simply too old.
 
 The reader's state is compared by value, so a `str` enum of the reader's states works as a plain string.
-runtime/supervisor.py evaluates the table; the daemon only sends what the supervisor decides.
+runtime/supervisor.py evaluates the table; the daemon only sends what the supervisor decides. `is_blind` is
+the `lidar_blind` rule on its own, for the training env and `lidarpilot evaluate` (training/env.py).
 """
 
 from __future__ import annotations
@@ -18,13 +19,15 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
+from typing import Protocol
 
 from firmware_bridge.base import BaseState
-from runtime.config import SupervisorSettings
+from runtime.config import LidarSettings, SupervisorSettings
+from runtime.lidar.profiles import BLIND_VALID_FRACTION, PROFILES
 from runtime.lidar.revolution import Revolution
 
 __all__ = ["StopReason", "StopKind", "LidarView", "Snapshot", "Rule", "RULES", "first_holding",
-           "stale_after_s", "PAST_BASE_ROWS"]
+           "stale_after_s", "PAST_BASE_ROWS", "is_blind", "valid_returns_floor"]
 
 
 class _Named(str, Enum):
@@ -45,6 +48,8 @@ class StopReason(_Named):
     LIDAR_RECONNECTING = "lidar_reconnecting"
     LIDAR_HEALTH_ERROR = "lidar_health_error"
     LIDAR_CLOSED = "lidar_closed"
+    LIDAR_CORRUPT = "lidar_corrupt"
+    LIDAR_BLIND = "lidar_blind"
     NO_SCAN = "no_scan"
     STALE_SCAN = "stale_scan"
     BASE_LINK_LOST = "base_link_lost"
@@ -70,6 +75,17 @@ class StopKind(_Named):
     CORRIDOR = "corridor"
 
 
+class ReaderLike(Protocol):
+    """What `LidarView.of` reads from a reader (runtime.lidar.reader.LidarReader has it)."""
+
+    @property
+    def state(self) -> str: ...
+    @property
+    def generation(self) -> int: ...
+    @property
+    def revolution_period_s(self) -> float: ...
+
+
 @dataclass(frozen=True)
 class LidarView:
     """What the supervisor needs from the reader at one instant."""
@@ -77,6 +93,30 @@ class LidarView:
     state: str
     generation: int
     period_s: float
+    min_valid_returns: int = 0
+    """The blind floor (`valid_returns_floor`); 0: no revolution is blind."""
+
+    @classmethod
+    def of(cls, reader: ReaderLike, settings: LidarSettings) -> LidarView:
+        """The view of a reader configured by `settings` (its blind floor: `valid_returns_floor`)."""
+        return cls(reader.state, reader.generation, reader.revolution_period_s, valid_returns_floor(settings))
+
+
+def valid_returns_floor(settings: LidarSettings) -> int:
+    """`lidar.min_valid_returns`, or 0 there: the device profile's floor (an unknown model: 10% of
+    sample_rate_hz / scan_rate_hz)."""
+    if settings.min_valid_returns:
+        return settings.min_valid_returns
+    profile = PROFILES.get(settings.model)
+    if profile is not None:
+        return profile.min_valid_returns
+    return max(1, round(BLIND_VALID_FRACTION * settings.sample_rate_hz / settings.scan_rate_hz))
+
+
+def is_blind(revolution: Revolution, min_valid_returns: int) -> bool:
+    """The lidar_blind rule: a complete revolution with fewer valid returns (distance > 0) than the floor.
+    With none, every bin would read the maximum range: a covered lens looks like open space."""
+    return revolution.n_valid < min_valid_returns
 
 
 @dataclass(frozen=True)
@@ -147,6 +187,8 @@ RULES: tuple[Rule, ...] = (
     Rule(R.LIDAR_RECONNECTING, K.LIDAR, _lidar_is("reconnecting"), _RESTARTED),
     Rule(R.LIDAR_HEALTH_ERROR, K.LIDAR, _lidar_is("health_error"), _RESTARTED),
     Rule(R.LIDAR_CLOSED, K.LIDAR, _lidar_is("closed"), "never (the reader was closed: the daemon is exiting)"),
+    Rule(R.LIDAR_CORRUPT, K.LIDAR, _lidar_is("corrupt"),
+         "the reader accepting a revolution (its samples pass every check), state ok"),
     # last of the lidar rows: "stale", and any state not named above, is not "ok"
     Rule(R.LIDAR_STALE, K.LIDAR, lambda s: s.lidar.state != "ok", _RESTARTED),
     Rule(R.NO_SCAN, K.FRESHNESS, lambda s: s.revolution is None, "the first revolution"),
@@ -161,6 +203,9 @@ RULES: tuple[Rule, ...] = (
          refuses_older_data=True),
     Rule(R.LATENCY_OVERRUN, K.LATENCY, lambda s: s.overruns_in_row >= s.settings.overrun_limit,
          "a decision meeting the budget"),
+    # after the base rows, so that a base fault during a blind spell is seen (and older data refused after it)
+    Rule(R.LIDAR_BLIND, K.LIDAR, lambda s: is_blind(s.revolution, s.lidar.min_valid_returns),
+         "a revolution with at least the floor of valid returns"),
     Rule(R.STALE_SCAN, K.FRESHNESS, _recorded_before_base_fault_cleared,
          "a revolution completed after the base fault cleared", at_decision=True),
     Rule(R.POLICY_FAULT, K.POLICY, lambda s: s.proposed is None, "a decision with finite output", at_decision=True),

@@ -4,6 +4,11 @@
    model's output, beside the recorded figures.
 2. Lidar-model revolutions/s: one world with the vectorised caster, a batch of worlds in one call, and
    the same rays through pymunk's own segment queries (the baseline), in the same run.
+
+With `--clean-revolutions N` and/or `--corrupt-rate R`, instead: the reader's refusals of corrupted
+revolutions, offline (harness/bench/lidar_integrity.py): how many of N clean revolutions are refused (must
+be under 1 in 10,000), and under `lidar-corrupt:R` how many corrupted revolutions are refused and how much of
+the fault window the robot could drive on corrupted data, beside the reader without the checks.
 """
 
 from __future__ import annotations
@@ -43,7 +48,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--revolutions", type=int, default=160, help="revolutions for the statistics")
     ap.add_argument("--rays", type=int, default=360, help="rays per revolution for the caster benchmark")
     ap.add_argument("--batch", type=int, default=16, help="worlds in the batched caster call")
+    ap.add_argument("--clean-revolutions", type=int, default=0, metavar="N",
+                    help="refusals among N clean revolutions through the reader's path (offline)")
+    ap.add_argument("--corrupt-rate", type=float, default=0.0, metavar="R",
+                    help="lidar-corrupt:R over a fault window: refusals and driving on corrupted data")
+    ap.add_argument("--window-s", type=float, default=10.0, help="fault window per world (s)")
+    ap.add_argument("--worlds", type=int, default=8, help="seeded worlds (paper room and random arenas)")
+    ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
+    if args.clean_revolutions < 0 or not 0.0 <= args.corrupt_rate <= 1.0 or args.worlds < 1 or args.window_s <= 0:
+        ap.error("--clean-revolutions >= 0, --corrupt-rate in [0, 1], --worlds >= 1, --window-s > 0")
+    if args.clean_revolutions or args.corrupt_rate:
+        return _integrity(args)
 
     revs = []
     poses = [(-1.2, -1.2, 0.3), (1.0, -1.3, 2.0), (0.0, 1.2, -1.0), (-1.3, 0.1, 0.0)]
@@ -89,6 +105,31 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  vectorised numpy, batch of {args.batch:<3d}      {batch:10.0f}   ({batch / pym:.1f}x)")
     print(f"  full lidar model + physics, A1M8    {full:10.0f}   (~250 samples, robot moving)")
     return 0
+
+
+def _integrity(args) -> int:
+    from harness.bench.lidar_integrity import clean_revolutions, corrupt_window, report, timed
+
+    bad = False
+    if args.clean_revolutions:
+        run, wall = timed(clean_revolutions, args.clean_revolutions, args.seed, worlds=args.worlds)
+        print(f"clean stream: {args.worlds} worlds (paper room, random arenas), seed {args.seed}, {wall:.1f} s")
+        for line in report(run):
+            print("  " + line)
+        rate = run.clean_refused / max(run.completed, 1)
+        bad = rate >= 1e-4
+        print(f"  clean refusal rate {rate:.2e} (bound 1e-4): {'FAIL' if bad else 'ok'}")
+        for why in run.refusals[:5]:
+            print(f"    refused: {why}")
+    if args.corrupt_rate:
+        print(f"lidar-corrupt:{args.corrupt_rate:g}, {args.window_s:g} s window in each of {args.worlds} worlds")
+        for checks, name in ((False, "without the checks (plausibility only)"), (True, "with the checks")):
+            run, wall = timed(corrupt_window, args.corrupt_rate, window_s=args.window_s, seed=args.seed,
+                              worlds=args.worlds, checks=checks)
+            print(f" {name} ({wall:.1f} s):")
+            for line in report(run):
+                print("  " + line)
+    return 1 if bad else 0
 
 
 if __name__ == "__main__":

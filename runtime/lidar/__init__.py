@@ -8,6 +8,10 @@ Modules, one owner of state each:
 - `device`: the device conversation (`Device`: start sequence, health, RESET polling, stop and motor off);
 - `frames`: one decoder per wire format, each yielding the same sample arrays (`DecodedFrames`);
 - `assembly`: revolutions from samples, and the one plausibility check (`plausibility`);
+- `integrity`: the checks a plausible revolution's samples must pass for flipped bits (`check_integrity`);
+- `stream`: one scan stream's bytes -> accepted or refused revolutions (`ScanStream`: decoder, assembler,
+  the check-bit hold-off), the reader's whole per-block path;
+- `period`: the measured revolution period, bounded (`RevolutionPeriod`);
 - `reader`: `LidarReader`, the thread and its state machine (`LidarState`), which the daemon uses.
 
 The reader speaks the device's protocol itself (docs/rplidar.md, "Wire protocol"); the `rplidar` 0.9.5
@@ -23,13 +27,17 @@ Each hazard of docs/rplidar.md, "Driver hazards", and what is done about it:
  3. Health code byte-swapped by the driver: `Device.get_health` decodes the u16 little-endian as it is
     (0x8001, not 384); `decode_health_code` swaps the stock driver's value back, for code that uses it.
  4. No resync after a lost byte: every frame is checked (S xor !S, check bit, angle < 360 deg); the first
-    bad frame ends the stream (STOP, restart). Misaligned frames that pass both check bits are caught at
-    the revolution: sample count, angle steps and total angular travel must be plausible, and
-    REJECTS_BEFORE_RESTART implausible revolutions in a row restart the stream.
+    bad frame ends the stream (STOP, restart), and the revolutions of its block and the next
+    `bad_frame_holdoff_revolutions` are refused. Misaligned frames, and flipped bits, that pass the check
+    bits are caught at the revolution: sample count, angle steps and total angular travel must be
+    plausible, and the samples must sit on the encoder grid, within the quality range and without a
+    one-bit distance spike (docs/rplidar.md, "Corrupted samples"). A refused revolution puts the reader in
+    "corrupt" at once; REJECTS_BEFORE_RESTART refused revolutions in a row restart the stream.
  5. Reconnect: after an I/O error, or repeated failed starts, the port is closed and a fresh `Device` (with
     a fresh port and no state from the old one) is opened, with back-off.
  6. Unplug surfaces as OSError / SerialException: both mean "reconnect", never a crash.
- 7. Revolutions with <= 5 valid samples: assembled here from every sample, so empty ones are delivered.
+ 7. Revolutions with <= 5 valid samples: assembled here from every sample, so empty ones are delivered
+    (and the supervisor stops on one with too few returns: `lidar_blind`, runtime/stops.py).
  8. The first revolution after every (re)start is partial: everything before the first start flag is dropped;
     a revolution is complete when the next start flag arrives.
  9. `max_buf_meas`: not used (no `iter_measures`); a backlog is read in one block and only its newest

@@ -4,6 +4,8 @@ The rules are stated once, in `plausibility`, over three numbers (`AngleStats`: 
 step, total angular travel). `validate_revolution` computes them from a whole revolution's angles; the
 `Assembler` folds them in while the revolution arrives, block by block, so completing one costs a few
 comparisons and one copy, not a pass over the whole revolution. Both give the numbers to `plausibility`.
+Given `IntegrityRules`, the Assembler also checks a plausible revolution's samples for flipped bits
+(runtime/lidar/integrity.py): one vectorised pass over ~250 samples when it completes.
 Hazards (docs/rplidar.md, "Driver hazards"): 4 (a misaligned stream that passes the frame checks is caught
 here), 7 (every sample is kept, so empty revolutions are delivered) and 8 (what comes before the first start
 flag is dropped; a revolution is complete when the next start flag arrives).
@@ -17,9 +19,17 @@ import numpy as np
 
 from runtime.config import LidarSettings
 from runtime.lidar.frames import DecodedFrames
+from runtime.lidar.integrity import IntegrityRules, check_integrity
 from runtime.lidar.revolution import Revolution
 
-__all__ = ["AngleStats", "Assembler", "Completed", "plausibility", "validate_revolution", "wrapped_steps"]
+__all__ = ["AngleStats", "Assembler", "Completed", "plausibility", "validate_revolution", "wrapped_steps",
+           "IMPLAUSIBLE", "CORRUPT"]
+
+IMPLAUSIBLE = "lidar_bad_revolution"
+"""The fault kind of a revolution `plausibility` refuses (a lost start flag, a misaligned stream)."""
+CORRUPT = "lidar_corrupt_revolution"
+"""The fault kind of a plausible revolution whose samples show flipped bits (or that came too soon after a
+frame that failed its check bits, runtime/lidar/stream.py)."""
 
 
 @dataclass(frozen=True)
@@ -73,20 +83,26 @@ def validate_revolution(angle_deg: np.ndarray, settings: LidarSettings) -> str |
 
 @dataclass(frozen=True)
 class Completed:
-    """A revolution completed by a start flag: the revolution, or why it is implausible (then None)."""
+    """A revolution completed by a start flag: the revolution, or (then None) why it is refused and the
+    fault kind that counts it (IMPLAUSIBLE or CORRUPT)."""
 
     revolution: Revolution | None
     why: str | None
+    kind: str = ""
+    held_off: bool = False
+    """Refused only for coming too soon after a bad frame (its own samples passed every check)."""
 
 
 class Assembler:
     """The revolution being assembled: preallocated sample arrays plus its running `AngleStats`.
 
     Owns everything between decoded samples and complete revolutions: the arrays, whether a start flag has
-    been seen since the last reset, and the last angle of the previous block (for the step into the next)."""
+    been seen since the last reset, and the last angle of the previous block (for the step into the next).
+    integrity: the checks for flipped bits a plausible revolution must also pass (None: plausibility only)."""
 
-    def __init__(self, settings: LidarSettings):
+    def __init__(self, settings: LidarSettings, integrity: IntegrityRules | None = None):
         self.settings = settings
+        self.integrity = integrity
         self.capacity = capacity = settings.max_samples_per_revolution + 1
         self.angle = np.empty(capacity)
         self.distance = np.empty(capacity)
@@ -128,13 +144,23 @@ class Assembler:
                 if j > lo:
                     self._add(dec, lo, j, t, w, absw)
                 if self.count:
-                    why = plausibility(self.stats, self.settings)
-                    done.append(Completed(self._revolution(t) if why is None else None, why))
+                    done.append(self._complete(t))
             self._restart(started=True)
             lo = j
         if self.started and k > lo:
             self._add(dec, lo, k, t, w, absw)
         return done
+
+    def _complete(self, t: float) -> Completed:
+        why = plausibility(self.stats, self.settings)
+        if why is not None:
+            return Completed(None, why, IMPLAUSIBLE)
+        n = self.n
+        if self.integrity is not None:
+            why = check_integrity(self.angle[:n], self.distance[:n], self.quality[:n], self.integrity)
+            if why is not None:
+                return Completed(None, why, CORRUPT)
+        return Completed(self._revolution(t), None)
 
     def _add(self, dec: DecodedFrames, lo: int, hi: int, t: float, w: np.ndarray, absw: np.ndarray) -> None:
         """Samples [lo, hi) of a block; w/absw are the block's wrapped angle steps (w[i] = a[i] - a[i-1])."""

@@ -14,12 +14,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["ScanMode", "LidarProfile", "PROFILES", "STANDARD", "EXPRESS", "get_profile"]
+__all__ = ["ScanMode", "LidarProfile", "PROFILES", "STANDARD", "EXPRESS", "get_profile", "BLIND_VALID_FRACTION"]
 
 STANDARD = "Standard"
 """The legacy SCAN / FORCE_SCAN mode: 5-byte normal samples."""
 EXPRESS = "Express"
 """The legacy EXPRESS_SCAN mode (capsules); GET_SAMPLERATE reports its sample period beside STANDARD's."""
+BLIND_VALID_FRACTION = 0.1
+"""The default blind floor as a share of a revolution's samples. Physical A1s return on 52-58% of their samples
+in a room (docs/rplidar.md); the simulator's worlds at the training randomisation's highest dropout (55%) never
+gave fewer than 58 of ~235; a covered lens or nothing within 12 m gives none."""
 
 
 @dataclass(frozen=True)
@@ -57,6 +61,16 @@ class LidarProfile:
     range_noise_mm: float = 0.5
     range_noise_rel: float = 0.002
     """Range noise sigma = range_noise_mm + range_noise_rel * distance."""
+    beam_geometry_recorded: bool = False
+    """beam_offset_m and beam_angle_deg were fitted on real units of this model: the reader may check each
+    revolution's angles against the encoder grid they imply (runtime/lidar/integrity.py). Otherwise they are
+    a guess the simulator uses, and the check is off."""
+    max_quality: int | None = None
+    """The highest quality real units of this model send in a legacy SCAN sample (None: not recorded); a
+    sample above it can only be a corrupted one."""
+    blind_valid_fraction: float = BLIND_VALID_FRACTION
+    """A revolution with fewer valid returns than this share of the samples a revolution has at the top of
+    `scan_rate_range_hz` is blind (`min_valid_returns`)."""
 
     def __post_init__(self) -> None:
         names = [m.name for m in self.scan_modes]
@@ -67,6 +81,13 @@ class LidarProfile:
     def sample_rate_hz(self) -> float:
         """Normal-mode (legacy SCAN) samples per second."""
         return self.scan_modes[0].sample_rate_hz
+
+    @property
+    def min_valid_returns(self) -> int:
+        """The default blind floor: fewer valid returns (distance > 0) in a complete revolution is a
+        `lidar_blind` stop (runtime/stops.py). Taken from the fewest samples a revolution has (at the top of
+        the recorded scan-rate range), so that a fast-spinning unit is not judged on a count it cannot reach."""
+        return max(1, round(self.blind_valid_fraction * self.sample_rate_hz / self.scan_rate_range_hz[1]))
 
     def scan_mode(self, name: str) -> ScanMode | None:
         """The mode called `name`, or None where the model has no such mode."""
@@ -83,6 +104,8 @@ PROFILES: dict[str, LidarProfile] = {
         scan_modes=(ScanMode(STANDARD, 2000.0), ScanMode(EXPRESS, 4000.0)),
         scan_rate_range_hz=(7.7, 8.4),
         scan_rate_randomisation_hz=(5.5, 8.5),
+        beam_geometry_recorded=True,
+        max_quality=15,
     ),
     "A2M8": LidarProfile(
         name="A2M8",

@@ -3,15 +3,16 @@
 `LidarReader` is a state machine in two layers:
 
 - its public `state` (`LidarState`: "starting", "ok", "stale", "resyncing", "reconnecting", "health_error",
-  "closed"), which the supervisor turns into a stop when it is not "ok"; it changes only in `_transition`,
-  along the edges of `TRANSITIONS`;
+  "corrupt", "closed"), which the supervisor turns into a stop when it is not "ok"; it changes only in
+  `_transition`, along the edges of `TRANSITIONS`;
 - the life of the thread, a loop over `_Step`s (open the port, start the scan, stream, reconnect, shut
   down), each step a method that returns the next one. What a step finds (a fault) is entered as a fault
   count plus a state, in one call (`_enter`); a close request is applied once, in the loop (`_ON_CLOSING`).
 
 The parts it drives, one owner of state each: the port (runtime/lidar/port.py), the device conversation
-(runtime/lidar/device.py), the frame decoder (runtime/lidar/frames.py) and the revolution assembler with the
-plausibility check (runtime/lidar/assembly.py). What is done about each of the driver hazards of
+(runtime/lidar/device.py), the scan stream (runtime/lidar/stream.py: the frame decoder, the revolution
+assembler with the plausibility and integrity checks, the check-bit hold-off) and the revolution period
+(runtime/lidar/period.py, bounded). What is done about each of the driver hazards of
 docs/rplidar.md is listed in runtime/lidar/__init__.py.
 
 Faults are values: the reader counts `faults` and publishes `state`. `generation` increases with every
@@ -33,11 +34,13 @@ from enum import Enum, StrEnum
 import serial
 
 from runtime.config import LidarSettings
-from runtime.lidar.assembly import Assembler, Completed, validate_revolution
+from runtime.lidar.assembly import Completed, validate_revolution
 from runtime.lidar.device import RESET_GRACE_S, Device, DeviceEvents, StartFailed, decode_health_code
-from runtime.lidar.frames import DECODERS, DecodedFrames, FrameDecoder, LegacyScanDecoder, decode_frames
+from runtime.lidar.frames import DECODERS, DecodedFrames, decode_frames
+from runtime.lidar.period import RevolutionPeriod
 from runtime.lidar.port import GuardedSerial, LidarTimeout
 from runtime.lidar.revolution import Revolution
+from runtime.lidar.stream import ScanStream
 
 __all__ = [
     "LidarReader",
@@ -59,7 +62,8 @@ log = logging.getLogger("lidarpilot.lidar")
 SPINUP_TIMEOUT_S = 3.0
 """After SCAN, the first sample may take this long (the motor spins up, the rotation stabilises)."""
 REJECTS_BEFORE_RESTART = 3
-"""Implausible revolutions in a row that are treated as a misaligned stream (restart)."""
+"""Revolutions in a row refused on their own samples (implausible or corrupt) that are treated as a misaligned
+stream (restart)."""
 
 
 class LidarState(StrEnum):
@@ -77,6 +81,9 @@ class LidarState(StrEnum):
     """The device is missing, unplugged or will not start: the port is reopened, with back-off."""
     HEALTH_ERROR = "health_error"
     """The device reported a protection stop: it is being RESET."""
+    CORRUPT = "corrupt"
+    """The newest complete revolution was refused (implausible, corrupted samples, or too soon after a frame
+    that failed its check bits); the next accepted one makes the state "ok" again."""
     CLOSED = "closed"
     """close() was called. Final."""
 
@@ -171,8 +178,7 @@ class LidarReader:
         self._generation = 0
         self._latest: LidarUpdate | None = None
         self._seq = 0
-        self._period_s = 1.0 / settings.scan_rate_hz
-        self._last_complete_t: float | None = None
+        self._period = RevolutionPeriod(settings)
         self._ready = threading.Event()
         self.last_error = ""
         self.info: dict | None = None
@@ -189,8 +195,7 @@ class LidarReader:
         self.bytes_read = 0
         self.motor_stopped_on_exit = False
         # the stream
-        self._decoder: FrameDecoder = LegacyScanDecoder()
-        self._asm = Assembler(settings)
+        self._scan = ScanStream(settings)
         self._rejects_in_row = 0
         self._missing = False
         self._steps: dict[_Step, Callable[[_Life], _Step]] = {
@@ -216,8 +221,9 @@ class LidarReader:
 
     @property
     def revolution_period_s(self) -> float:
-        """Measured seconds per revolution (EMA over consecutive revolutions), or 1 / scan_rate_hz."""
-        return self._period_s
+        """Measured seconds per revolution (a bounded moving average, runtime/lidar/period.py), or at first
+        1 / scan_rate_hz, within the same bounds."""
+        return self._period.period_s
 
     def start(self) -> LidarReader:
         if self._thread is not None:
@@ -254,7 +260,7 @@ class LidarReader:
             "reconnects": self.reconnects,
             "generation": self._generation,
             "bytes_read": self.bytes_read,
-            "revolution_period_s": round(self._period_s, 6),
+            "revolution_period_s": round(self._period.period_s, 6),
             "faults": dict(self.faults),
             "last_error": self.last_error,
             "motor_stopped_on_exit": self.motor_stopped_on_exit,
@@ -409,10 +415,9 @@ class LidarReader:
         """A scan has started: a new generation, a fresh decoder for its format, no revolution in progress."""
         with self._lock:
             self._generation += 1
-        self._decoder = DECODERS[device.scan_type]()
-        self._asm.reset()
+        self._scan.restart(DECODERS[device.scan_type]())
         self._rejects_in_row = 0
-        self._last_complete_t = None
+        self._period.restart()
 
     def _stream(self, device: Device) -> None:
         """Read and decode until closing (returns) or a fault (raises _StreamBroken / I/O errors)."""
@@ -442,42 +447,43 @@ class LidarReader:
 
     def _feed(self, data: bytes, t: float) -> None:
         """Decode a block received at t, assemble it, publish the newest valid revolution it completes."""
-        dec = self._decoder.feed(data)
-        if dec is None:
-            return
-        k = dec.first_bad
-        if k:
-            self._take(self._asm.push(dec, k, t), t)
-        if k < len(dec):
-            self._asm.reset()
-            raise _StreamBroken("lidar_bad_frame", f"frame {k} of a {len(dec)}-frame block: {dec.bad_reason}")
+        fed = self._scan.feed(data, t)
+        if fed.completed:
+            self._take(fed.completed, t)
+        if fed.bad is not None:
+            raise _StreamBroken("lidar_bad_frame", fed.bad)
 
     def _take(self, done: list[Completed], t: float) -> None:
-        """Count the revolutions a block completed, in order, and publish the newest valid one (hazard 9)."""
+        """Count the revolutions a block completed, in order, and publish the newest valid one (hazard 9). A
+        refused one that is the block's last puts the reader in "corrupt" at once (a stop, not a wait for the
+        newest published revolution to turn stale)."""
         newest: Revolution | None = None
+        self._period.completed(t, len(done), all(c.revolution is not None for c in done))
         for c in done:
             if c.revolution is None:
+                if newest is not None:  # older than a refused one: never published
+                    self.skipped += 1
+                    newest = None
                 self.rejected += 1
+                self._fault(c.kind, c.why)
+                log.debug("lidar: revolution refused: %s", c.why)  # the state change says it at warning
+                if c.held_off:
+                    continue
                 self._rejects_in_row += 1
-                self._fault("lidar_bad_revolution", c.why)
-                log.warning("lidar: revolution rejected: %s", c.why)
                 if self._rejects_in_row >= REJECTS_BEFORE_RESTART:
                     self._rejects_in_row = 0
-                    self._asm.reset()
+                    self._scan.drop()
                     raise _StreamBroken("lidar_bad_frame",
-                                        f"{REJECTS_BEFORE_RESTART} implausible revolutions in a row")
+                                        f"{REJECTS_BEFORE_RESTART} refused revolutions in a row")
                 continue
             self._rejects_in_row = 0
-            if self._last_complete_t is not None:
-                dt = t - self._last_complete_t
-                if 0 < dt < 10 * self._period_s + 1.0:
-                    self._period_s += 0.2 * (dt - self._period_s)
-            self._last_complete_t = t
             if newest is not None:
                 self.skipped += 1
             newest = c.revolution
         if newest is not None:
             self._publish(newest)
+        elif done[-1].revolution is None:
+            self._transition(LidarState.CORRUPT, done[-1].why)
 
     def _publish(self, rev: Revolution) -> None:
         with self._lock:

@@ -22,6 +22,7 @@ LIDAR_FAULTS = {
     "lidar-health-error": None,
     "lidar-garbage": None,  # what a wrong baud rate looks like
     "lidar-stale-start": None,  # already scanning when the driver connects
+    "lidar-blind": None,  # lens covered: valid frames, every sample a zero on the encoder grid
 }
 BASE_FAULTS = {
     "base-corrupt": "rate",

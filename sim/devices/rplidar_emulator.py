@@ -19,6 +19,9 @@ Behaviour (docs/rplidar.md, "Wire protocol"):
   setDTR raises ENOTTY there), so the emulated motor runs from power-on until a PWM of 0 arrives.
 - Health: status 0 unless a health fault is active. `lidar-health-error` is a protection stop: scanning
   stops, SCAN is rejected (no reply), and the error stays latched after the window until a RESET.
+- `lidar-blind`: a covered lens. Frames stay valid, but every sample is a zero (distance 0, quality 0) at its
+  encoder angle (the reported angle less the triangulation offset, docs/rplidar.md), as a device with no
+  return sends it.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from collections.abc import Iterable
 import numpy as np
 import rplidar
 
+from runtime.lidar.integrity import encoder_angle_deg
 from runtime.lidar.profiles import EXPRESS, LidarProfile
 from sim.devices import rplidar_protocol as p
 from sim.devices.faults import LIDAR_FAULTS, Fault, FaultSchedule, corrupt_and_drop
@@ -268,9 +272,20 @@ class RPLidarEmulator(PtyDevice):
                              s.distance_mm[keep])
             if not len(s):
                 return
+        if self._faults.active("lidar-blind"):
+            s = self._blinded(s)
         if self.record:
             self.sent.append(s)
         self._queue(p.encode_samples(s.new_scan, s.quality, s.angle_deg, s.distance_mm), float(s.t_s[0]))
+
+    def _blinded(self, s: LidarSamples) -> LidarSamples:
+        """No returns: each sample at its encoder angle (on the 1/64 deg grid), distance and quality 0."""
+        pr = self.profile
+        enc = encoder_angle_deg(s.angle_deg, s.distance_mm, beam_angle_deg=pr.beam_angle_deg,
+                                beam_offset_mm=pr.beam_offset_m * 1000.0)
+        angle = np.mod(np.rint(np.mod(enc, 360.0) * 64.0), 360 * 64) / 64.0
+        zero = np.zeros(len(s))
+        return LidarSamples(s.t_s, s.new_scan, zero.astype(np.int16), angle, zero)
 
     def _transmit(self, t_s: float) -> None:
         if not self._out:

@@ -87,3 +87,36 @@ def test_assembler_drops_the_partial_first_revolution_and_keeps_empty_ones():
     rev = done[0].revolution
     assert len(rev) == n and rev.n_valid == 0 and rev.t_complete_s == 1.0  # empty, and still delivered
     assert np.array_equal(rev.angle_deg, grid[n:2 * n])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 700), st.integers(0, 2**31 - 1), st.sampled_from([0.0, 0.3, 0.9, 1.0]))
+def test_integrity_checks_take_any_decoded_revolution(n, seed, zeros):
+    """Whatever the frames decoded to (any angle, distance and quality the wire format can carry), the
+    integrity checks give a reason or None, never an exception (runtime/lidar/integrity.py)."""
+    from runtime.lidar.integrity import IntegrityRules, check_integrity
+
+    rng = np.random.default_rng(seed)
+    angle = rng.integers(0, 360 * 64, n) / 64.0
+    dist = rng.integers(0, 65536, n) / 4.0 * (rng.random(n) >= zeros)
+    quality = rng.integers(0, 64, n).astype(np.int16)
+    why = check_integrity(angle, dist, quality, IntegrityRules.for_settings(SETTINGS))
+    assert why is None or isinstance(why, str)
+    assert check_integrity(angle, dist, quality, IntegrityRules(spikes=False)) is None  # nothing to go on
+
+
+def test_an_ideal_revolution_passes_the_integrity_checks():
+    """Samples exactly on the encoder grid, each valid one moved by the offset its distance implies."""
+    from runtime.lidar.integrity import IntegrityRules, check_integrity
+
+    n = 250
+    enc = (np.arange(n) * 360.0 / n + 355.0) % 360.0
+    dist = np.where(np.arange(n) % 3 == 0, 0.0, 400.0 + 10.0 * np.arange(n))
+    angle = np.where(dist > 0, enc - 7.9 + np.degrees(np.arctan2(24.0, np.maximum(dist, 1.0))), enc) % 360.0
+    quality = np.where(dist > 0, 15, 0)
+    rules = IntegrityRules.for_settings(SETTINGS)
+    assert rules.grid_tolerance_deg == 1.5 and rules.max_quality == 15
+    assert check_integrity(angle, dist, quality, rules) is None
+    moved = angle.copy()
+    moved[100] = (moved[100] + 3.0) % 360.0
+    assert "encoder grid" in check_integrity(moved, dist, quality, rules)

@@ -370,6 +370,32 @@ def test_misaligned_or_corrupted_stream_is_detected_and_restarted(fault, kind):
     assert all(_rkey(rev) in keys for rev in run.published()[-4:])
 
 
+def test_flips_the_check_bits_miss_are_refused_and_the_reader_says_corrupt():
+    """lidar-corrupt at a low rate: besides the bad frames (restarts), revolutions are refused on their own
+    samples or for following a bad frame (the state goes "corrupt" at once), and the reader comes back."""
+    with reader_on_emulator(["lidar-corrupt:0.001@0.8+2.5"], speed=2.0) as run:
+        wait_until(lambda: run.emu.t_s > 3.5 and run.reader.state == "ok", what="fault window over")
+        n = len(run.updates)
+        wait_until(lambda: len(run.updates) >= n + 3)
+        r = run.reader
+        assert r.faults["lidar_corrupt_revolution"] >= 1 and "corrupt" in run.states
+        assert r.rejected >= r.faults["lidar_corrupt_revolution"]
+    keys = run.exact_keys()
+    assert all(_rkey(rev) in keys for rev in run.published()[-3:])
+
+
+def test_a_blind_lens_gives_revolutions_with_no_return_that_pass_every_check():
+    """lidar-blind: valid frames, every sample a zero on the encoder grid; delivered (the supervisor stops on
+    them: lidar_blind), never refused as corrupt."""
+    with reader_on_emulator(["lidar-blind@0.4+1.2"]) as run:
+        wait_until(lambda: run.emu.t_s > 2.0 and len(run.updates) >= 10, what="through the window")
+        r = run.reader
+        assert r.rejected == 0 and r.state == "ok" and "corrupt" not in run.states
+    counts = [rev.n_valid for rev in run.published()]
+    assert 0 in counts and counts[0] > 0 and counts[-1] > 0  # returns, none, returns again
+    assert all(rev.quality.max() == 0 for rev in run.published() if rev.n_valid == 0)
+
+
 def test_silence_goes_stale_then_restarts():
     with reader_on_emulator(["lidar-silence@0.6+0.8"]) as run:
         wait_until(lambda: "stale" in run.states and run.reader.state == "ok", what="stale then ok")

@@ -18,7 +18,7 @@ S = LidarState
 
 def test_states_are_the_strings_the_supervisor_builds_stop_reasons_from():
     assert [s.value for s in LidarState] == [
-        "starting", "ok", "stale", "resyncing", "reconnecting", "health_error", "closed"]
+        "starting", "ok", "stale", "resyncing", "reconnecting", "health_error", "corrupt", "closed"]
     assert tuple(s.value for s in LidarState) == STATES
     assert S.OK == "ok" and isinstance(S.OK, str)
     assert f"lidar_{S.HEALTH_ERROR}" == "lidar_health_error" and str(S.STALE) == "stale"

@@ -194,8 +194,9 @@ def test_goals_in_order():
 
 # -- the table ------------------------------------------------------------------------------------------
 REASONS = ["startup", "lidar_starting", "lidar_stale", "lidar_resyncing", "lidar_reconnecting", "lidar_health_error",
-           "lidar_closed", "no_scan", "stale_scan", "base_link_lost", "base_link_degraded", "bumper", "cliff",
-           "wheel_drop", "latency_overrun", "policy_fault", "goal_reached", "too_close"]
+           "lidar_closed", "lidar_corrupt", "lidar_blind", "no_scan", "stale_scan", "base_link_lost",
+           "base_link_degraded", "bumper", "cliff", "wheel_drop", "latency_overrun", "policy_fault", "goal_reached",
+           "too_close"]
 
 
 def test_the_reasons_are_todays_strings_and_the_table_has_every_one():
@@ -245,3 +246,58 @@ def test_between_revolutions_only_the_rows_that_need_no_decision():
     s.note_stop(StopReason.LIDAR_STALE, 10.01)
     assert s.watch(10.02, view("stale"), ring, 1, OK_BASE) is None  # already in force: nothing to send
     assert s.stops_by_reason == {"lidar_stale": 1}
+
+
+# -- a blind lidar, a refused revolution (issue 11, items 1 and 3) ------------------------------------------------
+FAR_RING = [(2.0 * math.cos(a), 2.0 * math.sin(a)) for a in np.radians(np.arange(0, 360, 10))]
+"""36 returns 2 m away all round: above the A1M8's blind floor (24), nothing in any corridor."""
+
+
+def test_a_blind_revolution_stops_until_enough_returns_come_back():
+    floor = LidarView("ok", 1, PERIOD, 24)
+    s = sup()
+    blind = revolution()  # 250 samples, every one a zero: a covered lens reads as open space
+    v = s.decide(10.01, floor, blind, 1, OK_BASE, (0.3, 0.0))
+    assert v.stop_reason == "lidar_blind" and (v.v_m_s, v.omega_rad_s) == (0.0, 0.0)
+    assert s.hazard(10.02, floor, blind, 1, OK_BASE) == "lidar_blind"  # between revolutions too: no decision needed
+    few = revolution(FAR_RING[:23], t=10.125)  # one return short of the floor
+    assert s.decide(10.13, floor, few, 1, OK_BASE, (0.3, 0.0)).stop_reason == "lidar_blind"
+    v = s.decide(10.26, floor, revolution(FAR_RING[:24], t=10.25), 1, OK_BASE, (0.3, 0.0))
+    assert not v.is_stop and v.v_m_s > 0  # (acceleration-limited from the stop)
+    assert s.stops_by_reason == {"lidar_blind": 1}
+    # without a floor (a view built without one) nothing is blind
+    assert not sup().decide(10.01, view(), blind, 1, OK_BASE, (0.3, 0.0)).is_stop
+
+
+def test_blind_comes_after_the_base_rows():
+    floor = LidarView("ok", 1, PERIOD, 24)
+    assert sup().hazard(10.01, floor, revolution(), 1, BaseState(alive=True, bumper=True)) == "bumper"
+    assert sup().hazard(10.01, LidarView("stale", 1, PERIOD, 24), revolution(), 1, OK_BASE) == "lidar_stale"
+
+
+def test_a_refused_revolution_stops_at_once_until_one_is_accepted():
+    s = sup()
+    rev = revolution(FAR_RING, t=10.0)
+    assert not s.decide(10.01, view(), rev, 1, OK_BASE, (0.3, 0.0)).is_stop
+    # the reader refused the next revolution ("corrupt"): the newest published one is still fresh, and yet
+    assert s.watch(10.13, view("corrupt"), rev, 1, OK_BASE) == "lidar_corrupt"
+    s.note_stop(StopReason.LIDAR_CORRUPT, 10.13)
+    v = s.decide(10.26, view(), revolution(FAR_RING, t=10.25), 1, OK_BASE, (0.3, 0.0))
+    assert not v.is_stop and s.stops_by_reason == {"lidar_corrupt": 1}
+
+
+def test_the_blind_floor_comes_from_the_config_or_the_device_profile():
+    from runtime.config import LidarSettings
+    from runtime.lidar.profiles import PROFILES
+    from runtime.stops import valid_returns_floor
+
+    a1 = PROFILES["A1M8"]
+    assert valid_returns_floor(LidarSettings()) == a1.min_valid_returns == round(0.1 * 2000 / 8.4)
+    assert valid_returns_floor(LidarSettings(min_valid_returns=60)) == 60
+    assert valid_returns_floor(LidarSettings(model="X9", scan_rate_hz=10.0)) == 20
+
+    class Reader:
+        state, generation, revolution_period_s = "ok", 3, 0.12
+
+    assert LidarView.of(Reader(), LidarSettings(model="A2M8")) == LidarView("ok", 3, 0.12,
+                                                                              PROFILES["A2M8"].min_valid_returns)
