@@ -11,6 +11,11 @@ reward_closer when the step ends closer to the goal, reward_not_closer otherwise
 'progress' pays reward_progress_per_m per metre gained instead); max_episode_steps truncates. With
 `one_goal=True` (evaluation), reaching the goal terminates the episode instead.
 
+The supervisor's `lidar_blind` rule (runtime/stops.py `is_blind`) holds here too: an action chosen on a
+revolution with fewer valid returns than the device profile's floor is not driven; the base is commanded
+to stop for that step instead (counted in info's `blind_stops`), as the daemon would. So a policy never
+learns that a covered lens, or nothing in range, is open space to drive through.
+
 Worlds: 'paper', a TOML path, 'random:SEED' (one fixed arena), 'random' (a fresh arena every episode)
 or 'mix' (the paper room or a fresh arena, per episode). Training arenas are drawn with seeds below
 2**32; with `arena_seed_base` set (evaluation), the arena of an episode reset with seed s is
@@ -31,6 +36,7 @@ from runtime.contract import ActionTable, ObservationSpec, PolicyContract
 from runtime.lidar.profiles import get_profile
 from runtime.lidar.revolution import Revolution
 from runtime.observation import build_observation, goal_features, observation_bounds
+from runtime.stops import is_blind
 from sim.body.simulation import Simulation
 from sim.lidar.model import LidarOptions
 from sim.world.world import World, WorldError, load_world, random_world
@@ -73,7 +79,8 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
     Action: Discrete(n) indexes the preset's (v, omega) table.
     terminated: a collision (or, with one_goal, reaching the goal). truncated: max_episode_steps reached.
     info: pose, goal, goals_reached, collision, distance_m, path_length_m, start_goal_distance_m,
-    is_success (at least one goal reached), world (its name).
+    is_success (at least one goal reached), world (its name), blind_stops (steps of this episode whose
+    action was replaced by a stop: the revolution it was chosen on was blind).
     """
 
     metadata = {"render_modes": []}
@@ -95,6 +102,9 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
         self.contract = contract_from_preset(self.preset)
         self.spec_obs: ObservationSpec = self.contract.observation
         self.actions: ActionTable = self.contract.actions
+        self.min_valid_returns = get_profile(self.preset.lidar_model).min_valid_returns
+        """The lidar_blind floor: the device profile's (the daemon's default, lidar.min_valid_returns = 0)."""
+        self.blind_stops = 0
         self._fixed_world: World | None = None
         if self.world_spec not in ("random", "mix"):
             self._fixed_world = load_world(self.world_spec)
@@ -183,6 +193,7 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
         )
         self.steps = 0
         self.goals_reached = 0
+        self.blind_stops = 0
         self.path_length_m = 0.0
         self.start_pose = start
         self.start_goal_distance_m = math.hypot(self.goal[0] - start[0], self.goal[1] - start[1])
@@ -226,6 +237,10 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
 
     def _step(self, v: float, w: float) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         p = self.preset
+        if self.last_revolution is not None and is_blind(self.last_revolution, self.min_valid_returns):
+            if (v, w) != (0.0, 0.0):
+                self.blind_stops += 1
+            v, w = 0.0, 0.0
         prev_pose = self.sim.pose
         prev_collisions = self.sim.collisions
         self._apply(v, w)
@@ -272,6 +287,7 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
             "start_goal_distance_m": float(self.start_goal_distance_m),
             "steps": self.steps,
             "world": self.world.name,
+            "blind_stops": self.blind_stops,
         }
 
 

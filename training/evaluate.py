@@ -62,6 +62,8 @@ class EpisodeResult:
     """With the shield: decisions where another action replaced the policy's (its corridor was blocked)."""
     shield_stops: int = 0
     """With the shield: decisions where no action was clear and the base was stopped instead."""
+    blind_stops: int = 0
+    """Decisions on a blind revolution, stopped by the env as the daemon's lidar_blind rule does (training/env.py)."""
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -144,7 +146,7 @@ def evaluate_policy(
             seed=s, outcome=outcome, steps=int(info["steps"]), path_length_m=float(info["path_length_m"]),
             start_goal_distance_m=float(info["start_goal_distance_m"]), world=env.world.name,
             start=start, goal=goal, trajectory=np.asarray(traj) if traj is not None else None,
-            shield_overrides=overrides, shield_stops=stops,
+            shield_overrides=overrides, shield_stops=stops, blind_stops=int(info["blind_stops"]),
         ))
     return results
 

@@ -200,3 +200,27 @@ def test_bad_inputs_name_the_problem():
         get_preset("turbo")
     with pytest.raises(ValueError, match="no field"):
         get_preset("paper", learning_rat=1.0)
+
+
+def test_a_blind_revolution_is_not_driven_on(tmp_path):
+    """The daemon's lidar_blind rule in the env: in a hall whose walls are beyond the lidar's 12 m every sample
+    is a zero, so the action is replaced by a stop (counted) and the robot stays put; in the paper room never.
+    `evaluate` reports the count per episode."""
+    from training.evaluate import evaluate_policy
+
+    hall = tmp_path / "hall.toml"
+    hall.write_text("[room]\nwidth = 40.0\nheight = 40.0\n")
+    env = LidarNavEnv(str(hall))
+    obs, info = env.reset(seed=0, options={"start_pose": (0.0, 0.0, 0.0), "goal": (3.0, 0.0)})
+    assert env.last_revolution.n_valid == 0 and info["blind_stops"] == 0
+    for k in range(1, 4):
+        obs, _, _, _, info = env.step(2)  # straight on, at 0.3 m/s
+        assert info["blind_stops"] == k
+    assert info["pose"][0] == pytest.approx(0.0, abs=1e-6) and info["path_length_m"] == pytest.approx(0.0, abs=1e-6)
+    paper = LidarNavEnv("paper")
+    paper.reset(seed=0, options={"start_pose": (-1.0, 1.5, 0.0), "goal": (1.0, 1.5)})
+    for _ in range(3):
+        *_, info = paper.step(2)
+    assert info["blind_stops"] == 0 and info["pose"][0] > -1.0
+    (res,) = evaluate_policy(lambda o: (2, np.zeros(5)), str(hall), env.preset, 1, seed=0)
+    assert 0 < res.blind_stops < res.steps  # a random start, at the edge of range: some revolutions are blind
