@@ -396,7 +396,7 @@ class Daemon:
             return
         self._record_failure_seen = True
         self.faults["record_write_failed"] += 1
-        mode = getattr(self.cfg, "on_record_error", "continue")
+        mode = self.cfg.on_record_error
         what = "stopping the run" if mode == "stop" else "driving on without it"
         log.error("flight record %s: %s; closed with %d decisions in it; %s (on_record_error = %r)",
                   rec.path, rec.error, rec.decisions_written, what, mode)
