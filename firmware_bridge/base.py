@@ -3,12 +3,19 @@
 Frames: odometry pose is (x_m, y_m, yaw_rad) in the odometry frame fixed at connection time
 (x forward at start, y left, yaw counter-clockwise). Velocities: v_m_s forward, omega_rad_s
 counter-clockwise positive.
+
+Capabilities: `max_decel_m_s2`, how hard the base is sure to brake when commanded zero; the runtime's
+stopping distance rests on it (runtime/supervisor.py, docs/runtime.md "Stopping distance").
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+
+UNDECLARED_DECEL_M_S2 = 0.5
+"""`BaseDriver.max_decel_m_s2` of a driver that does not state its base's: a cautious figure (half the
+Kobuki's), so that a base nobody measured gets a longer stopping distance, not a shorter one."""
 
 
 @dataclass(frozen=True)
@@ -58,3 +65,11 @@ class BaseDriver(ABC):
     @abstractmethod
     def state(self) -> BaseState:
         """Latest base state (alive flag, hazards, battery, firmware)."""
+
+    @property
+    def max_decel_m_s2(self) -> float:
+        """The deceleration (m/s^2, > 0) the base reaches at least when commanded zero at any speed, from
+        when the command is written: the supervisor's braking distance v^2 / (2 a) uses it, so it must not
+        be more than the base really does (a driver states its base's figure, with its source;
+        `supervisor.base_decel_m_s2` overrides it). A driver that does not: UNDECLARED_DECEL_M_S2."""
+        return UNDECLARED_DECEL_M_S2

@@ -66,6 +66,12 @@ REQUEST_EXTRA_EVERY = 10
 REBASELINE_GAP_S = 1.0
 """A feedback gap longer than this (port still open) is treated like a reconnect: see the GAP_* bounds."""
 BASE_WATCHDOG_S = 0.3
+MAX_DECEL_M_S2 = 1.0
+"""The Kobuki's braking when commanded zero (`KobukiDriver.max_decel_m_s2`): this project's model of the
+base, the ramp the simulator gives it (sim/body/robot.py, `RobotParams.max_accel_m_s2`, which the Kobuki
+emulator applies), and no more than the base does with no host-side smoothing in between (this driver
+writes zero at once). docs/kobuki.md, "Braking", says where the figure comes from and when to override it
+(`supervisor.base_decel_m_s2`)."""
 GAP_BRAKE_M_S2 = 0.5
 GAP_RECENT_S = 1.5
 GAP_SLACK_M = 0.02
@@ -170,6 +176,11 @@ class KobukiDriver(BaseDriver):
         self._t_moving_cmd: float | None = None
 
     # -- BaseDriver ---------------------------------------------------------------------------------
+    @property
+    def max_decel_m_s2(self) -> float:
+        """MAX_DECEL_M_S2: what the supervisor's stopping distance assumes of this base."""
+        return MAX_DECEL_M_S2
+
     def start(self) -> None:
         """Start the I/O thread (idempotent). Opening happens on the thread, so a base that is not
         plugged in yet is not an error: it is retried with back-off."""
