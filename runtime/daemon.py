@@ -358,7 +358,7 @@ class Daemon:
         view = LidarView.of(reader, self.cfg.lidar)
         verdict = sup.decide(t_policy, view, rev, upd.generation, base_state, proposed,
                              goal_reached=goals is not None and goals.at_goal,
-                             alternatives=alternatives)
+                             alternatives=alternatives, base_decel_m_s2=base.max_decel_m_s2)
         t_verdict = self._clock()
         # a stop goes out as the base's own stop (zero at once); everything else as a velocity
         t_written = base.stop() if verdict.is_stop else base.send_velocity(verdict.v_m_s, verdict.omega_rad_s)

@@ -142,7 +142,12 @@ class Snapshot:
     goal_reached: bool = False
     """A goal was reached at this decision, or the last one was before."""
     clearance_m: float = float("inf")
-    """Free distance in the corridor the proposed command sweeps (runtime.supervisor.corridor_clearance_m)."""
+    """Free distance ahead in the corridor the command to be sent sweeps (after the limits), each return
+    brought nearer by how far the robot may have come since it was measured
+    (runtime.supervisor.corridor_clearance_m)."""
+    required_m: float = 0.0
+    """The clearance that command needs: its stopping distance from now plus the standstill clearance
+    (runtime.supervisor.StoppingModel.required_m)."""
 
 
 def stale_after_s(settings: SupervisorSettings, period_s: float) -> float:
@@ -211,8 +216,9 @@ RULES: tuple[Rule, ...] = (
     Rule(R.POLICY_FAULT, K.POLICY, lambda s: s.proposed is None, "a decision with finite output", at_decision=True),
     Rule(R.GOAL_REACHED, K.GOAL, lambda s: s.goal_reached,
          "the next decision, for an intermediate goal; the last goal: never", at_decision=True),
-    Rule(R.TOO_CLOSE, K.CORRIDOR, lambda s: not s.clearance_m >= s.settings.stop_distance_m,
-         "a proposed command (or, with the shield, another action) whose corridor is clear", at_decision=True),
+    Rule(R.TOO_CLOSE, K.CORRIDOR, lambda s: not s.clearance_m >= s.required_m,
+         "a command, as it would be sent, whose corridor is clear for its stopping distance (with the shield: "
+         "the proposed one or another action)", at_decision=True),
 )
 del R, K
 

@@ -26,7 +26,9 @@ import numpy as np
 from runtime.config import SupervisorSettings
 from runtime.contract import ActionTable, PolicyContract
 from runtime.lidar.revolution import Revolution
-from runtime.supervisor import first_clear, shield_ranking
+from runtime.supervisor import StoppingModel, first_clear, shield_ranking, stopping_model
+from sim.body.robot import RobotParams
+from sim.body.simulation import Simulation
 from training.env import EVAL_ARENA_SEED_BASE, LidarNavEnv
 from training.presets import PaperPreset
 
@@ -38,6 +40,7 @@ __all__ = [
     "preset_for_contract",
     "load_onnx_policy",
     "shielded_action",
+    "sim_stopping",
 ]
 
 
@@ -107,8 +110,9 @@ def evaluate_policy(
     """Run `episodes` seeded one-goal episodes; the first `record_trajectories` keep their poses.
 
     shield: apply the runtime supervisor's too_close rule with these settings, as the daemon does: a
-    choice whose corridor is blocked gives way to the policy's next best clear action (by its scores),
-    and with none clear the base is stopped for that revolution (runtime/supervisor.py)."""
+    choice whose corridor is blocked for its stopping distance gives way to the policy's next best clear
+    action (by its scores), and with none clear the base is stopped for that revolution
+    (runtime/supervisor.py; the stopping distance from the simulated robot: `sim_stopping`)."""
     act = policy.act if hasattr(policy, "act") else policy
     env = LidarNavEnv(world, preset, one_goal=True, arena_seed_base=arena_seed_base,
                       domain_randomisation=domain_randomisation)
@@ -128,8 +132,10 @@ def evaluate_policy(
                 obs, _, terminated, truncated, info = env.step(action)
             else:
                 assert env.last_revolution is not None
+                assert env.sim is not None
                 chosen = shielded_action(env.last_revolution, int(action), scores, env.actions, shield,
-                                         mount_yaw_deg=mount_yaw_deg)
+                                         mount_yaw_deg=mount_yaw_deg,
+                                         stopping=sim_stopping(env.sim, env.last_revolution, shield))
                 overrides += chosen is not None and chosen != action
                 stops += chosen is None
                 obs, _, terminated, truncated, info = env.stop_step() if chosen is None else env.step(chosen)
@@ -159,12 +165,35 @@ def shielded_action(
     settings: SupervisorSettings,
     *,
     mount_yaw_deg: float,
+    stopping: StoppingModel | None = None,
 ) -> int | None:
     """The daemon's shield on one decision: `action` if its corridor is clear, else the clear action with
-    the highest score, else None (stop). The same rule as runtime.supervisor.Supervisor.decide."""
+    the highest score, else None (stop). The same rule as runtime.supervisor.Supervisor.decide.
+
+    stopping: the decision's stopping model (`sim_stopping`); None: decided as the revolution completes,
+    the base at rest, braking as the simulated robot does."""
+    if stopping is None:
+        stopping = _stopping_at(revolution, settings, decel_m_s2=RobotParams().max_accel_m_s2, speed_m_s=0.0)
     order = list(shield_ranking(scores, action))
-    i = first_clear(revolution, (actions.command(k) for k in order), settings, mount_yaw_deg=mount_yaw_deg)
+    i = first_clear(revolution, (actions.command(k) for k in order), settings, mount_yaw_deg=mount_yaw_deg,
+                    stopping=stopping)
     return None if i is None else order[i]
+
+
+def sim_stopping(sim: Simulation, revolution: Revolution, settings: SupervisorSettings) -> StoppingModel:
+    """The stopping model of a decision on `revolution` in the simulator, as the daemon's supervisor builds
+    it on the robot: decided when the revolution completes, revolutions as far apart as this one lasted,
+    the robot's own braking (its ramp; `supervisor.base_decel_m_s2` overrides it) and its true speed."""
+    return _stopping_at(revolution, settings, decel_m_s2=sim.robot.params.max_accel_m_s2,
+                        speed_m_s=sim.velocity[0])
+
+
+def _stopping_at(revolution: Revolution, settings: SupervisorSettings, *, decel_m_s2: float,
+                 speed_m_s: float) -> StoppingModel:
+    t = revolution.t_complete_s
+    period_s = t - float(revolution.t_s[0]) if len(revolution) else 0.0
+    return stopping_model(settings, now_s=t, period_s=period_s, base_decel_m_s2=decel_m_s2,
+                          base_speed_m_s=speed_m_s)
 
 
 def summarise(results: list[EpisodeResult]) -> dict[str, Any]:

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_bridge.base import BaseState
+from firmware_bridge.base import UNDECLARED_DECEL_M_S2, BaseState
 from runtime.config import SupervisorSettings
 from runtime.lidar.revolution import Revolution
 from runtime.stops import RULES, StopKind, StopReason
-from runtime.supervisor import Goals, LidarView, Supervisor, corridor_clearance_m
+from runtime.supervisor import Goals, LidarView, Supervisor, corridor_clearance_m, stopping_model
 
 OK_BASE = BaseState(alive=True)
 PERIOD = 0.125
@@ -118,8 +118,8 @@ def test_return_in_the_corridor_ahead_stops():
     s = sup(stop_distance_m=0.28, robot_radius_m=0.177, side_margin_m=0.02)
     ahead = revolution([(0.25, 0.05)])
     assert s.decide(10.01, view(), ahead, 1, OK_BASE, (0.3, 0.0)).stop_reason == "too_close"
-    # the same return beside the path, behind the robot, or farther than the stop distance: no stop
-    for pts in ([(0.25, 0.30)], [(-0.25, 0.0)], [(0.40, 0.0)]):
+    # the same return beside the path, behind the robot, or beyond the stopping distance (0.40 m at 0.3 m/s): no stop
+    for pts in ([(0.25, 0.30)], [(-0.25, 0.0)], [(0.60, 0.0)]):
         s2 = sup(stop_distance_m=0.28)
         assert not s2.decide(10.01, view(), revolution(pts), 1, OK_BASE, (0.3, 0.0)).is_stop
     # backing up toward a return behind: stop; turning in place next to it: no stop
@@ -247,6 +247,158 @@ def test_between_revolutions_only_the_rows_that_need_no_decision():
     assert s.watch(10.02, view("stale"), ring, 1, OK_BASE) is None  # already in force: nothing to send
     assert s.stops_by_reason == {"lidar_stale": 1}
 
+
+# -- the stopping distance (issue 11, item 2): physics per decision, on the command as it is sent ---------------
+# Defaults: stop_distance_m 0.28 standstill, latency budget 50 ms, stale after 2 periods. At 8 Hz a command stands
+# for hold = max(0.125 + 0.05, 2 x 0.125) = 0.25 s; braking at 1.0 m/s^2 (the Kobuki's figure, and the tests').
+KOBUKI_DECEL = 1.0
+
+
+def required(v, *, standstill=0.28, hold=0.25, decel=KOBUKI_DECEL):
+    return standstill + v * hold + v * v / (2.0 * decel)
+
+
+def driving(s: Supervisor, command, t=10.0) -> None:
+    """Bring `s` to driving `command` (sent as is: the limits allow it from rest), decided at t + 0.005."""
+    v = s.decide(t + 0.005, view(), revolution(t=t), 1, OK_BASE, command, base_decel_m_s2=KOBUKI_DECEL)
+    assert not v.is_stop and (v.v_m_s, v.omega_rad_s) == command
+
+
+def swept_clear(rev: Revolution, command) -> bool:
+    """The default corridor of `command`, as long as 0.3 m/s needs, holds no return of `rev`."""
+    return math.isinf(corridor_clearance_m(rev, *command, mount_yaw_deg=0.0, half_width_m=0.197,
+                                           length_m=required(0.3)))
+
+
+def test_required_clearance_grows_with_speed_as_the_formula_says():
+    m = stopping_model(SupervisorSettings(), now_s=10.0, period_s=PERIOD, base_decel_m_s2=KOBUKI_DECEL)
+    assert m.hold_s == pytest.approx(0.25) and m.decel_m_s2 == KOBUKI_DECEL
+    for v in (0.0, 0.1, 0.3, 0.5, -0.5):
+        assert m.required_m(v) == pytest.approx(required(abs(v)))
+    assert m.required_m(0.0) == 0.28 and m.required_m(0.5) == pytest.approx(0.53)
+    # a slow lidar: the next decision is farther off, so the command stands longer
+    slow = stopping_model(SupervisorSettings(), now_s=10.0, period_s=0.2, base_decel_m_s2=KOBUKI_DECEL)
+    assert slow.required_m(0.5) == pytest.approx(required(0.5, hold=0.4))
+    # budget longer than a period: hold = period + budget
+    late = stopping_model(SupervisorSettings(latency_budget_ms=200.0), now_s=0.0, period_s=PERIOD, base_decel_m_s2=1.0)
+    assert late.hold_s == pytest.approx(0.325)
+    # the decel: the setting wins over the driver; a driver that states none gets the cautious default
+    assert stopping_model(SupervisorSettings(base_decel_m_s2=0.25), now_s=0.0, period_s=PERIOD,
+                          base_decel_m_s2=4.0).decel_m_s2 == 0.25
+    assert stopping_model(SupervisorSettings(), now_s=0.0, period_s=PERIOD, base_decel_m_s2=None).decel_m_s2 == \
+        UNDECLARED_DECEL_M_S2
+
+
+def test_the_same_return_stops_a_fast_command_and_lets_a_slow_one_drive():
+    ahead = revolution([(0.45, 0.0)])  # beyond the standstill clearance, within 0.5 m/s's 0.53 m
+    assert required(0.3) < 0.45 - 0.3 * 0.01 and required(0.5) > 0.45
+    slow = sup().decide(10.01, view(), ahead, 1, OK_BASE, (0.3, 0.0), base_decel_m_s2=KOBUKI_DECEL)
+    fast = sup().decide(10.01, view(), ahead, 1, OK_BASE, (0.5, 0.0), base_decel_m_s2=KOBUKI_DECEL)
+    assert not slow.is_stop and fast.stop_reason == "too_close"
+    # a base that brakes harder needs less: the driver's figure is used ...
+    hard = sup().decide(10.01, view(), ahead, 1, OK_BASE, (0.5, 0.0), base_decel_m_s2=4.0)
+    assert not hard.is_stop
+    # ... unless the configuration says otherwise
+    cfg = sup(base_decel_m_s2=1.0).decide(10.01, view(), ahead, 1, OK_BASE, (0.5, 0.0), base_decel_m_s2=4.0)
+    assert cfg.stop_reason == "too_close"
+
+
+def test_returns_are_judged_where_they_may_be_now_not_where_they_were_measured():
+    def rev_measured(age_s, now=10.2):
+        r = revolution([(0.70, 0.0)], t=now)
+        t_s = r.t_s.copy()
+        t_s[-1] = now - age_s
+        return Revolution(r.angle_deg, r.distance_mm, r.quality, t_s, now)
+
+    hw = 0.2
+    assert corridor_clearance_m(rev_measured(0.5), 0.5, 0.0, mount_yaw_deg=0.0, half_width_m=hw, length_m=0.53,
+                                travel_m_s=0.5, now_s=10.2) == pytest.approx(0.70 - 0.25)
+    fresh = sup().decide(10.2, view(), rev_measured(0.0), 1, OK_BASE, (0.5, 0.0), base_decel_m_s2=KOBUKI_DECEL)
+    old = sup().decide(10.2, view(), rev_measured(0.5), 1, OK_BASE, (0.5, 0.0), base_decel_m_s2=KOBUKI_DECEL)
+    assert not fresh.is_stop and old.stop_reason == "too_close"  # 0.70 - 0.5 x 0.5 s = 0.45 < 0.53
+
+
+def test_the_corridor_is_checked_on_the_command_as_it_is_sent():
+    ahead = revolution([(0.45, 0.0)], t=10.125)
+    # from rest the acceleration limit sends 0.25 of a proposed 0.5 (2 m/s^2 x 0.125 s): judged at 0.25, it drives
+    s = sup()
+    s.note_stop(StopReason.GOAL_REACHED, 10.005)
+    s._speed_bound = (0.0, 10.005)  # at rest (a goal stop long since braked out)
+    v = s.decide(10.13, view(), ahead, 1, OK_BASE, (0.5, 0.0), base_decel_m_s2=KOBUKI_DECEL)
+    assert not v.is_stop and v.v_m_s == pytest.approx(0.5 - 2.0 * 0.125) and v.clamped and v.proposed == (0.5, 0.0)
+    # already at 0.5 the same proposal is sent as is, and 0.45 m is too close for it
+    s2 = sup()
+    driving(s2, (0.5, 0.0))
+    assert s2.decide(10.13, view(), ahead, 1, OK_BASE, (0.5, 0.0), base_decel_m_s2=KOBUKI_DECEL).stop_reason == \
+        "too_close"
+
+
+def test_a_turn_in_place_the_acceleration_limit_keeps_rolling_is_judged_as_sent():
+    # driving at 0.5, the policy asks to turn in place (a pure rotation sweeps nothing): the limit sends
+    # (0.25, 0.5), and that still rolls into the return ahead
+    s = sup()
+    driving(s, (0.5, 0.0))
+    v = s.decide(10.13, view(), revolution([(0.30, 0.0)], t=10.125), 1, OK_BASE, (0.0, 0.5),
+                 base_decel_m_s2=KOBUKI_DECEL)
+    assert v.stop_reason == "too_close" and v.proposed == (0.0, 0.5)
+
+
+def test_a_turn_the_alpha_limit_cuts_short_is_judged_as_sent():
+    # driving a hard left, a return straight ahead: the proposed hard right turn would sweep clear of it,
+    # but after 0.125 s at 10 rad/s^2 only (0.3, 0.25) can be sent, and that sweeps it
+    s = sup()
+    driving(s, (0.3, 1.5))
+    ahead = revolution([(0.33, 0.0)], t=10.125)
+    assert swept_clear(ahead, (0.3, -1.5))
+    v = s.decide(10.13, view(), ahead, 1, OK_BASE, (0.3, -1.5), base_decel_m_s2=KOBUKI_DECEL)
+    assert v.stop_reason == "too_close"
+
+
+def test_the_shield_judges_each_alternative_as_it_would_be_sent():
+    # turning hard left; a return ahead, a little left. Straight on is blocked; a hard right turn, as
+    # proposed, would be clear, but as sent (0.3, 0.25) it sweeps the return too: no alternative, a stop
+    s = sup()
+    driving(s, (0.3, 1.5))
+    rev = revolution([(0.30, 0.05)], t=10.125)
+    assert swept_clear(rev, (0.3, -1.5))
+    v = s.decide(10.13, view(), rev, 1, OK_BASE, (0.3, 0.0), alternatives=[(0.3, -1.5)],
+                 base_decel_m_s2=KOBUKI_DECEL)
+    assert v.stop_reason == "too_close" and s.shield_overrides == 0
+    # the verdict of a shielded decision: proposed = the network's choice, (v, omega) = what is sent
+    s2 = sup()
+    driving(s2, (0.3, 0.0))
+    v2 = s2.decide(10.13, view(), rev, 1, OK_BASE, (0.3, 0.0), alternatives=[(0.3, -1.5)],
+                   base_decel_m_s2=KOBUKI_DECEL)
+    assert v2.shielded and v2.clamped and v2.proposed == (0.3, 0.0)
+    assert (v2.v_m_s, v2.omega_rad_s) == pytest.approx((0.3, -10.0 * 0.125))
+
+
+def test_after_a_stop_the_next_command_is_judged_at_the_speed_the_base_may_still_have():
+    # stopped from 0.5 m/s 0.125 s ago, braking at 1 m/s^2: the base may still do 0.375 m/s, faster than
+    # the 0.25 the acceleration limit lets out now, so 0.41 m ahead is too close (0.25 alone needs 0.374)
+    s = sup()
+    driving(s, (0.5, 0.0))
+    s.note_stop(StopReason.TOO_CLOSE, 10.005)
+    rev = revolution([(0.41, 0.0)], t=10.125)
+    assert required(0.25) < 0.41 - 0.375 * 0.005 < required(0.375)
+    assert s.decide(10.13, view(), rev, 1, OK_BASE, (0.5, 0.0), base_decel_m_s2=KOBUKI_DECEL).stop_reason == \
+        "too_close"
+    # once the base has braked out, the same return lets 0.25 m/s drive
+    s.note_stop(StopReason.TOO_CLOSE, 10.6)
+    assert not s.decide(10.73, view(), revolution([(0.41, 0.0)], t=10.725), 1, OK_BASE, (0.5, 0.0),
+                        base_decel_m_s2=KOBUKI_DECEL).is_stop
+
+
+def test_a_near_return_is_judged_at_the_heading_the_arc_has_when_it_gets_there():
+    # a hard right turn (radius 0.2 m) passes 0.16 m from a return at (0.20, 0.10): the body (0.177 m)
+    # touches it. Turning the whole 0.53 m corridor by the heading reached at its far end (60 deg) would
+    # swing the return out of it; at the heading reached 0.22 m on (32 deg) it is still inside.
+    rev = revolution([(0.20, 0.10)])
+    near = corridor_clearance_m(rev, 0.3, -1.5, mount_yaw_deg=0.0, half_width_m=0.197, length_m=required(0.5))
+    assert near < required(0.5)
+    # far returns still swing out of a hard turn's way
+    assert math.isinf(corridor_clearance_m(revolution([(0.35, 0.25)]), 0.3, -1.5, mount_yaw_deg=0.0,
+                                           half_width_m=0.197, length_m=required(0.5)))
 
 # -- a blind lidar, a refused revolution (issue 11, items 1 and 3) ------------------------------------------------
 FAR_RING = [(2.0 * math.cos(a), 2.0 * math.sin(a)) for a in np.radians(np.arange(0, 360, 10))]

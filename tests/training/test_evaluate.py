@@ -136,8 +136,8 @@ def test_shielded_action_keeps_a_clear_choice_and_replaces_a_blocked_one_by_scor
     s = SupervisorSettings()
     scores = np.array([0.1, 0.2, 0.9, 0.5, 0.3])  # straight ahead first, then a gentle right turn
     assert shielded_action(_rev([(90.0, 1000.0)]), 2, scores, actions, s, mount_yaw_deg=0.0) == 2
-    # a post 0.27 m away, 30 deg to the left (330 deg clockwise): only the two right turns are clear
-    post = _rev([(330.0 + k, 270.0) for k in np.linspace(-3, 3, 7)])
+    # a post 0.27 m away, 35 deg to the left (325 deg clockwise): only the two right turns are clear
+    post = _rev([(325.0 + k, 270.0) for k in np.linspace(-3, 3, 7)])
     clear = [k for k in range(5) if shielded_action(post, k, np.eye(5)[k], actions, s, mount_yaw_deg=0.0) == k]
     assert clear == [3, 4]
     assert shielded_action(post, 2, scores, actions, s, mount_yaw_deg=0.0) == 3  # the best-scored clear one
