@@ -51,13 +51,16 @@ def bin_revolution(
     d = np.asarray(distance_mm, dtype=np.float64).ravel()
     if a.shape != d.shape:
         raise ValueError(f"angle_deg and distance_mm differ in length: {a.shape[0]} != {d.shape[0]}")
+    q = None if quality is None else np.asarray(quality, dtype=np.float64).ravel()
+    if q is not None and q.shape != a.shape:
+        raise ValueError(f"quality and angle_deg differ in length: {q.shape[0]} != {a.shape[0]}")
     n, w = spec.n_bins, spec.bin_width_deg
     lo, hi = spec.min_range_m, spec.max_range_m
 
     # Rule 2: valid samples (a finite angle too, so that the arithmetic below never meets inf or NaN).
     valid = (d > 0) & (d < np.inf) & np.isfinite(a)
-    if quality is not None and spec.min_quality > 0:
-        valid &= np.asarray(quality, dtype=np.float64).ravel() >= spec.min_quality
+    if q is not None and spec.min_quality > 0:
+        valid &= q >= spec.min_quality
     a, d = a[valid], d[valid]
 
     # Rule 1: robot angle, wrapped to [-180, 180), then the bin position; bin i holds positions [i, i + 1).
@@ -81,11 +84,18 @@ def bin_revolution(
             two_i = np.arange(0, 2 * n, 2)
             bins = np.minimum(vals[mid2.searchsorted(two_i, "left")], vals[mid2.searchsorted(two_i, "right")])
 
-    # Rules 3 and 5: clip, normalise.
+    # Rules 3 and 5: clip, normalise. Multiplying by the reciprocal keeps the result within [0, 1] (rounding is
+    # monotonic and span * (1 / span) rounds to at most 1), except for a span so small (subnormal) that the
+    # reciprocal overflows: 0 * inf would be NaN, so such a span is divided by instead.
     np.maximum(bins, lo, out=bins)
     np.minimum(bins, hi, out=bins)
     bins -= lo
-    bins *= 1.0 / (hi - lo)
+    span = hi - lo
+    scale = 1.0 / span
+    if math.isfinite(scale):
+        bins *= scale
+    else:
+        bins /= span
     return bins.astype(np.float32)
 
 
