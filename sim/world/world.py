@@ -229,7 +229,7 @@ def load_world(spec: str | Path) -> World:
 def parse_world(text: str, filename: str = "<world>", name: str = "world") -> World:
     try:
         data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
+    except ValueError as e:  # TOMLDecodeError, or tomllib's plain ValueError for an integer of > 4300 digits
         m = re.search(r"line (\d+)", str(e))
         line = m.group(1) if m else "?"
         raise WorldError(f"{filename}:{line}: TOML syntax error: {e}") from None
@@ -264,8 +264,8 @@ def parse_world(text: str, filename: str = "<world>", name: str = "world") -> Wo
                     continue
                 raise err(table, index, None, f"missing field {k!r}")
             v = entry[k]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise err(table, index, k, f"must be a finite number, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite(v):
+                raise err(table, index, k, f"must be a finite number, got {_short(v)}")
             out[k] = float(v)
         return out
 
@@ -293,6 +293,19 @@ def parse_world(text: str, filename: str = "<world>", name: str = "world") -> Wo
             else:
                 boxes.append(Box(f["x"], f["y"], f["width"], f["height"], f["yaw"]))
     return World(r["width"], r["height"], tuple(cylinders), tuple(boxes), name=name)
+
+
+def _finite(v: int | float) -> bool:
+    """A finite float, or an int a float can hold (TOML integers are unbounded in tomllib)."""
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
+def _short(v: object) -> str:
+    text = repr(v)
+    return text if len(text) <= 40 else f"{text[:20]}... ({len(text)} characters)"
 
 
 def _locate(text: str, table: str, index: int | None, fld: str | None) -> int:
