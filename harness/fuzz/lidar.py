@@ -16,9 +16,10 @@ from harness.fuzz.mutate import blocks, random_stream_case
 from harness.fuzz.targets import Target, mutation_count
 from runtime.config import LidarSettings
 from runtime.contract import ObservationSpec
-from runtime.lidar.assembly import Assembler, Completed, validate_revolution
+from runtime.lidar.assembly import Completed, validate_revolution
 from runtime.lidar.frames import DECODERS, FRAME_LEN, DecodedFrames, decode_frames
 from runtime.lidar.protocol import TYPE_SCAN
+from runtime.lidar.stream import ScanStream
 from runtime.observation import build_observation, observation_bounds
 
 __all__ = ["TARGETS", "lidar_stream", "check_decoder", "check_assembler", "check_observation", "SPECS", "LIDAR",
@@ -107,23 +108,20 @@ def _check_completed(c: Completed, t: float) -> None:
 
 
 def check_assembler(case: tuple[bytes, list[int]]) -> None:
-    """The reader's path (runtime/lidar/reader.py `_feed`): decode, push the good frames, restart the stream at
-    a bad one. Every revolution it completes is plausible by the one check; rejections say why."""
+    """The reader's whole per-block path (runtime/lidar/stream.py `ScanStream`: decoder, assembler with its
+    plausibility and integrity checks, the hold-off after a bad frame), restarted at a bad frame as the reader
+    restarts the scan. Every revolution it accepts is plausible by the one check; a refusal says why."""
     data, cuts = case
-    decoder, asm = DECODERS[TYPE_SCAN](), Assembler(LIDAR)
+    stream = ScanStream(LIDAR)
     t = 0.0
     for block in blocks(data, cuts):
         t += 0.002
-        dec = decoder.feed(block)
-        if dec is None:
-            continue
-        k = dec.first_bad
-        if k:
-            for c in asm.push(dec, k, t):
-                _check_completed(c, t)
-        if k < len(dec):
-            asm.reset()
-            decoder = DECODERS[TYPE_SCAN]()
+        fed = stream.feed(block, t)
+        for c in fed.completed:
+            _check_completed(c, t)
+        if fed.bad is not None:
+            assert fed.used >= 0
+            stream.restart(DECODERS[TYPE_SCAN]())
 
 
 # --- revolutions as arrays -----------------------------------------------------------------------------------
@@ -195,8 +193,8 @@ def check_observation(case: tuple) -> None:
 
 TARGETS = (
     Target("lidar_decoder", "legacy 5-byte scan frames, fed in random blocks", (), draw_stream_case, check_decoder),
-    Target("lidar_assembler", "decoded frames -> revolutions, as the reader feeds them", (), draw_stream_case,
-           check_assembler),
+    Target("lidar_assembler", "scan stream -> revolutions (runtime/lidar/stream.py, the reader's path)", (),
+           draw_stream_case, check_assembler),
     Target("observation", "build_observation on revolutions with NaN/inf/negative/huge samples and poses",
            (ValueError,), draw_observation_case, check_observation),
 )

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from harness.fuzz import lidar
 from harness.fuzz.lidar import SPECS, lidar_stream
 from runtime.contract import ObservationSpec
+from runtime.lidar.stream import ScanStream
 from runtime.observation import build_observation
 from tests.fuzzing import check, cuts, fuzz, mutated_bytes, revolutions, special
 
@@ -19,13 +20,10 @@ STREAM = lidar_stream()
 
 
 def test_the_valid_stream_gives_three_plausible_revolutions():
-    """The seed every mutation starts from is a real stream: the checks see revolutions, not only refusals."""
-    from runtime.lidar.assembly import Assembler
-    from runtime.lidar.frames import LegacyScanDecoder
-
-    dec = LegacyScanDecoder().feed(STREAM)
-    done = Assembler(lidar.LIDAR).push(dec, len(dec), 1.0)
-    assert dec.first_bad == len(dec) and [c.why for c in done] == [None, None, None]
+    """The seed every mutation starts from is a real stream: the checks see accepted revolutions, not only
+    refusals (through the reader's own path, integrity checks included)."""
+    fed = ScanStream(lidar.LIDAR).feed(STREAM, 1.0)
+    assert fed.bad is None and [c.why for c in fed.completed] == [None, None, None]
 
 
 @fuzz(300)
