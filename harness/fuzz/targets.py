@@ -45,7 +45,7 @@ def outcome(target: Target, case: Any) -> str | BaseException:
     return "ok"
 
 
-MODULES = ("lidar", "supervisor", "kobuki", "loaders")
+MODULES = ("lidar", "supervisor", "kobuki", "loaders", "record")
 """The modules of harness/fuzz that hold targets (each a TARGETS tuple), in the order they are run."""
 
 
