@@ -6,7 +6,7 @@ import math
 import struct
 
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from firmware_bridge.kobuki import codec
@@ -329,13 +329,20 @@ def test_base_control_matches_kobuki_core_formulas(v, w):
 
 
 @given(st.floats(-0.7, 0.7), st.floats(-3.0, 3.0))
+@example(0.005859375, 3.0)  # a radius of 1.95 mm is sent as the spin code 1
 def test_base_control_inverse_recovers_the_velocity(v, w):
     c = velocity_to_base_control(v, w)
     assume(abs(c.radius_mm) < 32767)
     v2, w2 = base_control_to_velocity(c.speed_mm_s, c.radius_mm)
     # quantisation: 1 mm/s of speed, 1 mm of radius
     assert abs(v2 - v) <= 0.006
-    assert abs(w2 - w) <= 0.035
+    if c.radius_mm == 1:
+        # radius 1 is the protocol's spin-in-place code: kobuki_core's int16 cast sends it for every radius in
+        # (1, 2) mm too, which the base then turns about its centre a little faster (by up to 2 mm / (b/2))
+        assert abs(v) * 1000.0 < 2.0 * max(abs(w), 1e-9) and v2 == 0.0
+        assert abs(w2 - w) <= abs(w) * 2.0 / 115.0 + 0.01
+    else:
+        assert abs(w2 - w) <= 0.035
 
 
 def test_clamp_velocity_and_bad_input():
