@@ -83,6 +83,7 @@ DRILLS: dict[str, str] = {
     "lidar-hangup": "lidar-hangup",
     "lidar-health-error": "lidar-health-error",
     "lidar-stale-start": "lidar-stale-start",
+    "lidar-blind": "lidar-blind",
     "base-corrupt": "base-corrupt:0.05",
     "base-drop": "base-drop:0.05",
     "base-silence": "base-silence",

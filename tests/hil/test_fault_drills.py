@@ -31,13 +31,15 @@ paper-room episodes (models/README.md), and a real-time run is not repeatable, s
 suite from failing on the policy's known rate while still failing a policy that cannot reach the goal."""
 
 EXPECTED = {
-    # fault kind -> (a key the report must count under faults_by_kind, a stop reason it must count)
+    # fault kind -> (a key the report must count under faults_by_kind, a stop reason it must count); a blind
+    # lidar is no device fault (its stream is valid): only its stop is counted
     "lidar-corrupt": ("lidar_bad_frame", "lidar_"),
     "lidar-drop": ("lidar_bad_frame", "lidar_"),
     "lidar-silence": ("lidar_silence", "lidar_stale"),
     "lidar-hangup": ("lidar_disconnect", "lidar_"),
     "lidar-health-error": ("lidar_health_error", "lidar_"),
     "lidar-stale-start": ("lidar_stale_stream", None),
+    "lidar-blind": (None, "lidar_blind"),
     "base-corrupt": ("base_link_degraded", "base_link_"),
     "base-drop": ("base_link_degraded", "base_link_"),
     "base-silence": ("base_link_lost", "base_link_lost"),
@@ -96,7 +98,8 @@ def _check_fault_handling(kind, spec, r) -> None:
     check = check_drill(r.truth, spec, period_s)
     assert check.problems() == [], f"{check}; {where}"
     fault_key, stop_prefix = EXPECTED[kind]
-    assert rep["faults_by_kind"].get(fault_key, 0) >= 1, rep["faults_by_kind"]
+    if fault_key is not None:
+        assert rep["faults_by_kind"].get(fault_key, 0) >= 1, rep["faults_by_kind"]
     if stop_prefix is not None:
         assert any(k.startswith(stop_prefix) and n >= 1 for k, n in rep["stops_by_reason"].items()), \
             rep["stops_by_reason"]
