@@ -104,7 +104,7 @@ def _torch_child(argv: list[str]) -> int:
     setup_logging(cfg.log_level)
     blob = torch.load(ckpt, map_location="cpu", weights_only=True)
     contract = PolicyContract.from_json(blob["contract"])
-    check_contract(contract, cfg.lidar)
+    check_contract(contract, cfg.lidar, cfg.supervisor)
     net = QNetwork(contract.observation.obs_size, contract.actions.n, tuple(blob["hidden"]))
     net.load_state_dict(blob["state_dict"])
     return execute_run(cfg, TorchPolicy(net, contract, ckpt))
