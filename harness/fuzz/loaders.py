@@ -201,9 +201,15 @@ def draw_contract_case(rng: np.random.Generator) -> Any:
 
 
 def _is_number(v: Any, integer: bool = False) -> bool:
+    """An int (integer fields), or an int or float a finite float can hold."""
     if isinstance(v, bool):
         return False
-    return isinstance(v, int) if integer else isinstance(v, (int, float)) and math.isfinite(v)
+    if integer:
+        return isinstance(v, int)
+    try:
+        return isinstance(v, (int, float)) and math.isfinite(v)
+    except OverflowError:  # an int beyond the float range
+        return False
 
 
 def check_contract(md: Any) -> None:
@@ -216,8 +222,10 @@ def check_contract(md: Any) -> None:
         if isinstance(default, str):
             assert isinstance(v, str) and v == getattr(c.observation, f.name), f"observation.{f.name}={v!r}"
         else:
-            assert _is_number(v, integer=isinstance(default, int)), f"observation.{f.name}={v!r} accepted"
-            assert v == getattr(c.observation, f.name)
+            integer = isinstance(default, int)
+            assert _is_number(v, integer=integer), f"observation.{f.name}={v!r} accepted"
+            got = getattr(c.observation, f.name)
+            assert (v if integer else float(v)) == got, f"observation.{f.name}: {v!r} read as {got!r}"
     for f in dataclasses.fields(ActionTable):
         v = act[f.name]
         assert isinstance(v, list) and all(_is_number(x) for x in v), f"actions.{f.name}={v!r} accepted"
