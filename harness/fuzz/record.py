@@ -36,7 +36,9 @@ def record_seed() -> bytes:
     p = policy()
     spec = p.contract.observation
     path = scratch_file("seed.jsonl", b"")
-    rec = FlightRecorder(path, {"model": p.describe(), "contract": p.contract.to_metadata()})
+    # the same bytes on every run and machine (the mutations index into them): no clock, no absolute path
+    model = p.describe() | {"path": "models/paper-room.onnx"}
+    rec = FlightRecorder(path, {"created_unix_s": 0.0, "model": model, "contract": p.contract.to_metadata()})
     rng = np.random.default_rng(0)
     for i in range(4):
         obs = rng.uniform(0, 1, spec.obs_size).astype(np.float32)
