@@ -259,8 +259,11 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
             continue
         node = data
         *parents, leaf = key.split(".")
-        for p in parents:
+        for i, p in enumerate(parents):
             node = node.setdefault(p, {})
+            if not isinstance(node, dict):  # e.g. `lidar = 5` in the file and --lidar on the command line
+                section = ".".join(parents[: i + 1])
+                raise ConfigError(f"{where}: [{section}] must be a table, got {type(node).__name__}")
         node[leaf] = value
     return config_from_dict(data, where=where)
 
@@ -298,6 +301,10 @@ def _build(cls: type, values: dict[str, Any], where: str, prefix: str):
     return cls(**kwargs)
 
 
+_MAX_CONFIG_INT = 2**63
+"""No number in the configuration comes near this; a larger TOML integer is refused before any arithmetic."""
+
+
 def _coerce(f: dataclasses.Field, value: Any, where: str, name: str) -> Any:
     default = f.default if f.default is not dataclasses.MISSING else None
     meta = f.metadata
@@ -323,6 +330,9 @@ def _coerce(f: dataclasses.Field, value: Any, where: str, name: str) -> Any:
     if meta.get("kind") in ("int", "float"):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{bad} must be a number, got {value!r}")
+        if isinstance(value, int) and abs(value) > _MAX_CONFIG_INT:
+            # TOML integers are unbounded: one of 400 digits overflows float() and math.isfinite()
+            raise ConfigError(f"{bad} is out of range: an integer of {len(str(abs(value)))} digits")
         if meta["kind"] == "int":
             if isinstance(value, float):
                 if not value.is_integer():
@@ -330,7 +340,7 @@ def _coerce(f: dataclasses.Field, value: Any, where: str, name: str) -> Any:
                 value = int(value)
         else:
             value = float(value)
-        if not math.isfinite(value):
+        if isinstance(value, float) and not math.isfinite(value):
             raise ConfigError(f"{bad} must be finite, got {value!r}")
         lo, hi = meta.get("lo"), meta.get("hi")
         if lo is not None and (value < lo or (meta.get("lo_open") and value == lo)):

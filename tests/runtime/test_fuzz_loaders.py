@@ -56,8 +56,6 @@ def test_config_files_under_run_flags(tree, overrides):
     check(T["config"], ("overrides", to_toml(tree).encode(), overrides))
 
 
-@pytest.mark.xfail(strict=True, reason="runtime/config.py load_config: an override under a key that is not a table "
-                   "raises TypeError (owner: config loader; reported, not yet fixed)")
 @pytest.mark.parametrize("text", ["lidar = 5\n", "base = \"x\"\n", "lidar = [1, 2]\n"])
 def test_a_flag_into_a_key_that_is_not_a_table_is_a_config_error(tmp_path, text):
     """Found by this fuzzing: `lidar = 5` in the file and `--lidar DEV` on the command line raised TypeError
@@ -68,8 +66,6 @@ def test_a_flag_into_a_key_that_is_not_a_table_is_a_config_error(tmp_path, text)
         load_config(path, {"lidar.device": "/dev/ttyUSB0", "base.device": "kobuki:/dev/ttyUSB1"})
 
 
-@pytest.mark.xfail(strict=True, reason="runtime/config.py _coerce: float(value) / math.isfinite(value) on an int "
-                   "beyond the float range raises OverflowError (owner: config loader; reported, not yet fixed)")
 @pytest.mark.parametrize("key", ["supervisor.stop_distance_m", "lidar.baudrate", "startup_timeout_s"])
 def test_an_integer_too_large_for_a_float_is_a_config_error(tmp_path, key):
     """Found by this fuzzing (bench fuzz): TOML integers have no bound in tomllib, and one of 400 digits for a
