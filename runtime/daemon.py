@@ -44,6 +44,7 @@ from runtime.observation import build_observation
 from runtime.policy import NonFiniteOutput, PolicyLike
 from runtime.realtime import GcControl, config_realtime_process
 from runtime.record import FlightRecorder
+from runtime.stops import valid_returns_floor
 from runtime.supervisor import Goals, LidarView, Supervisor, shield_ranking
 
 __all__ = ["Daemon", "StartupError", "process_age_s", "latency_summary", "EXIT_OK", "EXIT_STARTUP", "EXIT_ERROR"]
@@ -154,6 +155,7 @@ class Daemon:
         goal_radius = config.supervisor.goal_radius_m or GOAL_ODOMETRY_MARGIN * self.contract.goal_radius_m
         self.goals = Goals(config.goals, goal_radius) if config.goals else None
         self.supervisor = Supervisor(config.supervisor, mount_yaw_deg=config.lidar.mount_yaw_deg)
+        self._blind_floor = valid_returns_floor(config.lidar)
         self.reader: LidarReader | None = None
         self.base: BaseDriver | None = None
         self.recorder: FlightRecorder | None = None
@@ -311,7 +313,7 @@ class Daemon:
             return None
         base_state = base.state()
         self._track_base(base_state)
-        view = LidarView.of(reader, self.cfg.lidar)
+        view = LidarView.of(reader, self._blind_floor)
         stop = sup.watch(now, view, None if upd is None else upd.revolution,
                          None if upd is None else upd.generation, base_state)
         if stop is not None:
@@ -355,7 +357,7 @@ class Daemon:
         t_policy = self._clock()
         base_state = base.state()
         self._track_base(base_state)
-        view = LidarView.of(reader, self.cfg.lidar)
+        view = LidarView.of(reader, self._blind_floor)
         verdict = sup.decide(t_policy, view, rev, upd.generation, base_state, proposed,
                              goal_reached=goals is not None and goals.at_goal,
                              alternatives=alternatives, base_decel_m_s2=base.max_decel_m_s2)

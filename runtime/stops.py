@@ -97,9 +97,10 @@ class LidarView:
     """The blind floor (`valid_returns_floor`); 0: no revolution is blind."""
 
     @classmethod
-    def of(cls, reader: ReaderLike, settings: LidarSettings) -> LidarView:
-        """The view of a reader configured by `settings` (its blind floor: `valid_returns_floor`)."""
-        return cls(reader.state, reader.generation, reader.revolution_period_s, valid_returns_floor(settings))
+    def of(cls, reader: ReaderLike, min_valid_returns: int) -> LidarView:
+        """The view of a reader now, with its blind floor (`valid_returns_floor` of its settings: a constant,
+        computed once by the caller, not at every look)."""
+        return cls(reader.state, reader.generation, reader.revolution_period_s, min_valid_returns)
 
 
 def valid_returns_floor(settings: LidarSettings) -> int:

@@ -451,5 +451,5 @@ def test_the_blind_floor_comes_from_the_config_or_the_device_profile():
     class Reader:
         state, generation, revolution_period_s = "ok", 3, 0.12
 
-    assert LidarView.of(Reader(), LidarSettings(model="A2M8")) == LidarView("ok", 3, 0.12,
+    assert LidarView.of(Reader(), valid_returns_floor(LidarSettings(model="A2M8"))) == LidarView("ok", 3, 0.12,
                                                                               PROFILES["A2M8"].min_valid_returns)
