@@ -22,7 +22,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["ClosedLoopResult", "GroundTruth", "run_closed_loop", "world_to_odom", "lidarpilot_cmd", "read_first_line"]
+__all__ = ["ClosedLoopResult", "GroundTruth", "run_closed_loop", "world_to_odom", "lidarpilot_cmd", "read_first_line",
+           "terminate"]
 
 
 def lidarpilot_cmd() -> list[str]:
@@ -200,23 +201,13 @@ def run_closed_loop(
         if daemon.poll() is None:
             if stop_sent_s is None:
                 stop_sent_s = time.monotonic() - t_daemon
-            daemon.send_signal(signal.SIGTERM)
-            try:
-                daemon.wait(10)
-            except subprocess.TimeoutExpired:
-                daemon.kill()
-                daemon.wait()
+            terminate(daemon)
     finally:
         if daemon is not None and daemon.poll() is None:
             daemon.kill()
             daemon.wait()
         if emu.poll() is None:
-            emu.send_signal(signal.SIGTERM)
-            try:
-                emu.wait(10)
-            except subprocess.TimeoutExpired:
-                emu.kill()
-                emu.wait()
+            terminate(emu)
     time.sleep(0.05)
     truth = GroundTruth.from_log(log)
     rep = json.loads(report.read_text()) if report.exists() else {}
@@ -234,6 +225,17 @@ def run_closed_loop(
         base_path=paths.get("base", "") if "paths" in locals() else "",
         stop_sent_s=stop_sent_s,
     )
+
+
+def terminate(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
+    """SIGTERM (the daemon's and the emulator's clean exit: zero command, report, ptys closed), then SIGKILL
+    if it has not exited within timeout_s; returns once it has exited."""
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 def read_first_line(proc: subprocess.Popen, timeout_s: float) -> str:

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from harness.closed_loop import lidarpilot_cmd, read_first_line
+from harness.closed_loop import lidarpilot_cmd, read_first_line, terminate
 from runtime.contract import PolicyContract
 from runtime.policy import NonFiniteOutput
 
@@ -136,11 +136,7 @@ def run_backend(backend: str, model: Path, work: Path, *, decisions: int, speed:
             killer.cancel()
             proc.returncode = os.waitstatus_to_exitcode(status)
     finally:
-        emu.send_signal(signal.SIGTERM)
-        try:
-            emu.wait(10)
-        except subprocess.TimeoutExpired:
-            emu.kill()
+        terminate(emu)
     if not report.exists():
         raise RuntimeError(f"{backend}: the daemon wrote no report (exit {proc.returncode}); see {err_path}")
     rep = json.loads(report.read_text())

@@ -16,7 +16,7 @@ import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from harness.closed_loop import GroundTruth, lidarpilot_cmd, read_first_line, world_to_odom
+from harness.closed_loop import GroundTruth, lidarpilot_cmd, read_first_line, terminate, world_to_odom
 from tests.waits import wait_until
 
 START = (-1.4, 0.0, 0.0)
@@ -99,12 +99,7 @@ class LiveLoop:
     def close(self) -> None:
         self._kill_running()
         if self.emu.poll() is None:
-            self.emu.send_signal(signal.SIGTERM)
-            try:
-                self.emu.wait(10)
-            except subprocess.TimeoutExpired:
-                self.emu.kill()
-                self.emu.wait()
+            terminate(self.emu)
 
     def start(self, model: Path, *, name: str = "d", args: Sequence[str] = (), env: dict | None = None,
               preexec_fn: Callable[[], None] | None = None, record: bool = False) -> Daemon:
