@@ -63,6 +63,7 @@ from runtime.realtime import GcControl, config_realtime_process
 from runtime.record import FlightRecorder
 from runtime.stops import valid_returns_floor
 from runtime.supervisor import Goals, LidarView, Supervisor, shield_ranking
+from runtime.telemetry import DecisionFrame, Event, Sink, SinkLogHandler
 
 __all__ = ["Daemon", "StartupError", "DeviceRefused", "process_age_s", "latency_summary", "EXIT_OK", "EXIT_STARTUP",
            "EXIT_ERROR", "EXIT_REFUSED"]
@@ -175,6 +176,7 @@ class Daemon:
         reader_factory: Callable[..., LidarReader] | None = None,
         clock: Callable[[], float] = time.monotonic,
         lidar_stopper: Callable[[LidarSettings, float], bool] = stop_lidar_motor,
+        sinks: Iterable[Sink] = (),
     ):
         body = body_from_settings(config.base)
         narrow_corridor_m = config.supervisor.robot_radius_m
@@ -217,6 +219,13 @@ class Daemon:
         self.reader: LidarReader | None = None
         self.base: BaseDriver | None = None
         self.recorder: FlightRecorder | None = None
+        """The flight record (also one of `sinks`)."""
+        self.sinks: list[Sink] = list(sinks)
+        """Where each decision's frame and each event go (runtime/telemetry.py): the record, the live view."""
+        self._sink_log: SinkLogHandler | None = None
+        self._sinks_broken: list[Sink] = []
+        self._last_stop_reason: str | None = None
+        self._faults_seen: dict[str, int] = {}
         self._record_failure_seen = False
         self.gc = GcControl(config.realtime.gc)
         self.decisions = 0
@@ -304,13 +313,16 @@ class Daemon:
             self._stop_only = True
             self.base = self._open_base()
             return
+        header = {
+            "model": getattr(self.policy, "describe", lambda: {})(),
+            "contract": self.contract.to_metadata(),
+            "config": cfg.to_dict(),
+        }
         if cfg.record:
-            self.recorder = FlightRecorder(cfg.record, {
-                "model": getattr(self.policy, "describe", lambda: {})(),
-                "contract": self.contract.to_metadata(),
-                "config": cfg.to_dict(),
-            })
+            self.recorder = FlightRecorder(cfg.record, header)
+            self.sinks.insert(0, self.recorder)
             self._check_record()
+        self._open_sinks(header)
         rt = cfg.realtime
         if rt.enabled or rt.cpus:
             # before the I/O threads start: on Linux a new thread inherits its creator's policy and affinity,
@@ -375,6 +387,7 @@ class Daemon:
             return
         self._setup = setup
         self._blind_floor = valid_returns_floor(self.cfg.lidar, setup)
+        self._sinks_call("lidar_setup", _setup_dict(setup))
         diffs = device_differences(self.contract, setup, stop_distance_m=self.cfg.supervisor.stop_distance_m)
         self.lidar_differences = [d.message for d in diffs]
         for d in diffs:
@@ -427,6 +440,8 @@ class Daemon:
         if stop is not None:
             base.stop()
             sup.note_stop(stop, now)
+        if self.sinks:
+            self._note_events(now)
         wait = MAX_WAIT_S
         stale_at = None if upd is None else sup.stale_at(upd.revolution, view)
         if stale_at is not None:
@@ -443,6 +458,10 @@ class Daemon:
         goals = self.goals
         if goals is not None:
             goals.update(pose)
+            if goals.just_reached and self.sinks:
+                self._event(Event(t_wake, "goal", "info", "goal_reached",
+                                  f"goal {goals.reached} of {len(self.cfg.goals)} reached at odometry pose "
+                                  f"({pose[0]:.3f}, {pose[1]:.3f}, {pose[2]:.3f})"))
         goal = goals.current if goals is not None else (0.0, 0.0)
         obs = build_observation(rev.angle_deg, rev.distance_mm, rev.quality, pose, goal, spec)
         t_obs = self._clock()
@@ -490,15 +509,73 @@ class Daemon:
                 self.faults["latency_overrun"] += 1
         else:
             self.unsent += 1
-        if self.recorder is not None:
-            self.recorder.write(
-                t_s=rev.t_complete_s, seq=upd.seq, generation=upd.generation, n_samples=len(rev),
-                n_valid=rev.n_valid, pose=pose, goal_xy=goal, obs=obs, n_bins=spec.n_bins, action=action,
-                q=q, proposed=proposed, command=(verdict.v_m_s, verdict.omega_rad_s), stop=verdict.stop_reason,
-                latency_ms=latency_ms,
-            )
-            if self.recorder.failed:
+        if self.sinks:
+            stages = {} if latency_ms is None else {
+                k: v * 1000.0 for k, v in zip(STAGES, (upd.t_published_s - rev.t_complete_s, t_wake - upd.t_published_s,
+                                                       t_obs - t_wake, t_policy - t_obs, t_verdict - t_policy,
+                                                       t_written - t_verdict))}
+            frame = DecisionFrame(
+                i=self.decisions - 1, t_s=rev.t_complete_s, seq=upd.seq, generation=upd.generation, revolution=rev,
+                new_scan=getattr(rev, "new_scan", None), obs=obs, n_bins=spec.n_bins, pose=pose, goal_xy=goal,
+                action=action, q=q, proposed=proposed, command=(verdict.v_m_s, verdict.omega_rad_s),
+                stop=None if verdict.stop_reason is None else str(verdict.stop_reason), latency_ms=latency_ms,
+                stages_ms=stages, t_written_s=t_written)
+            self._sinks_call("decision", frame)
+            self._note_events(t_verdict)
+            if self.recorder is not None and self.recorder.failed:
                 self._check_record()
+
+    # -- sinks -------------------------------------------------------------------------------------
+    def _open_sinks(self, header: dict[str, Any]) -> None:
+        for sink in self.sinks:
+            if sink is not self.recorder:
+                self._sink_guard(sink, "open", header)
+        if self.sinks:
+            self._sink_log = SinkLogHandler(self._event, clock=self._clock)
+            logging.getLogger("lidarpilot").addHandler(self._sink_log)
+
+    def _sink_guard(self, sink: Sink, method: str, *args: Any) -> None:
+        """Call one sink; a sink that raises (it should not: it keeps its own failure in `error`) is skipped
+        from then on, its exception kept as its error."""
+        if sink in self._sinks_broken:
+            return
+        try:
+            getattr(sink, method)(*args)
+        except Exception as e:
+            self._sinks_broken.append(sink)
+            with contextlib.suppress(Exception):
+                sink.error = f"{method}: {type(e).__name__}: {e}"
+            self.faults["sink_failed"] += 1
+            log.error("%s %s failed: %s: driving on without it", type(sink).__name__, getattr(sink, "path", ""),
+                      sink.error)
+
+    def _sinks_call(self, method: str, *args: Any) -> None:
+        for sink in self.sinks:
+            self._sink_guard(sink, method, *args)
+
+    def _event(self, event: Event) -> None:
+        """Hand an event to every sink (from any thread: the log handler runs in the thread that logs)."""
+        self._sinks_call("event", event)
+
+    def _note_events(self, now: float) -> None:
+        """A change of the supervisor's stop reason, and each fault counted since the last call, as events."""
+        reason = self.supervisor.stop_reason
+        reason = None if reason is None else str(reason)
+        if reason != self._last_stop_reason:
+            if reason is None:
+                self._event(Event(now, "stop_cleared", "info", self._last_stop_reason or "",
+                                  f"stop {self._last_stop_reason} cleared: driving"))
+            else:
+                self._event(Event(now, "stop", "warning" if reason != "goal_reached" else "info", reason,
+                                  f"stop: {reason}"))
+            self._last_stop_reason = reason
+        faults = self.faults if self.reader is None else self.faults + self.reader.faults
+        if faults != self._faults_seen:
+            for kind, n in faults.items():
+                new = n - self._faults_seen.get(kind, 0)
+                if new > 0:
+                    self._event(Event(now, "fault", "warning", kind, f"fault {kind} (+{new}, {n} in all)"))
+            self._faults_seen = dict(faults)
 
     def _check_record(self) -> None:
         """A flight record that failed (disk full): say so once, count it, and go on or stop the run."""
@@ -556,8 +633,14 @@ class Daemon:
                 self.base.close()
             except Exception as e:
                 log.warning("base close failed: %s", e)
+        if self._sink_log is not None:
+            logging.getLogger("lidarpilot").removeHandler(self._sink_log)
+            self._sink_log = None
+        for sink in self.sinks:
+            if sink not in self._sinks_broken:
+                with contextlib.suppress(Exception):  # never raises; a failure is in its error
+                    sink.close()
         if self.recorder is not None:
-            self.recorder.close()  # never raises; a failure is in its error
             self._check_record()
         self.gc.stop()
         self._t_end = self._clock()
@@ -637,6 +720,7 @@ class Daemon:
             "realtime_warnings": self.realtime_warnings,
             "gc_collections": self.gc.collections,
             "record": self._record_stats(),
+            "sinks": [{"kind": type(k).__name__, **_sink_stats(k)} for k in self.sinks if k is not self.recorder],
         }
 
     def _lidar_stats(self) -> dict[str, Any] | None:
@@ -658,6 +742,30 @@ class Daemon:
     def write_report(self, path: str) -> None:
         """Write the report atomically (temp file + rename); raises OSError, leaving no temp file."""
         write_json_atomic(path, self.report(), indent=2, sort_keys=True, default=_json_default)
+
+
+def _setup_dict(setup: Any) -> dict[str, Any]:
+    """The reader's LidarSetup as plain values, for the sinks."""
+    to_dict = getattr(setup, "to_dict", None)
+    if callable(to_dict):
+        return to_dict()
+    mode = getattr(setup, "mode", None)
+    reported = getattr(setup, "modes_reported", ()) or ()
+    return {"model": getattr(setup, "model", None), "identified": getattr(setup, "identified", None),
+            "firmware": list(getattr(setup, "firmware", ()) or ()), "hardware": getattr(setup, "hardware", None),
+            "serial": getattr(setup, "serial", None), "mode": getattr(mode, "name", None),
+            "mode_id": getattr(setup, "mode_id", None), "answer_type": getattr(setup, "answer_type", None),
+            "sample_rate_hz": getattr(setup, "sample_rate_hz", None), "baudrate": getattr(setup, "baudrate", None),
+            "max_range_m": getattr(setup, "max_range_m", None), "min_range_m": getattr(setup, "min_range_m", None),
+            "modes_reported": [getattr(m, "name", str(m)) for m in reported],
+            "fallback": getattr(setup, "fallback", None)}
+
+
+def _sink_stats(sink: Sink) -> dict[str, Any]:
+    try:
+        return {"path": getattr(sink, "path", ""), "error": getattr(sink, "error", None), **sink.stats()}
+    except Exception as e:  # pragma: no cover - the report must still be written
+        return {"path": getattr(sink, "path", ""), "error": f"stats: {e}"}
 
 
 def peak_rss_mb() -> float:

@@ -123,6 +123,24 @@ class FlightRecorder:
             return
         self.decisions_written = self.decisions
 
+    # the daemon's Sink interface (runtime/telemetry.py): this format keeps decisions only
+    def open(self, header: dict[str, Any]) -> None:
+        """Opened in __init__ (the header is its first line)."""
+
+    def lidar_setup(self, setup: dict[str, Any]) -> None:
+        """Not kept in this format."""
+
+    def event(self, event: Any) -> None:
+        """Not kept in this format."""
+
+    def decision(self, frame: Any) -> None:
+        """One decision line from a runtime.telemetry.DecisionFrame."""
+        rev = frame.revolution
+        self.write(t_s=frame.t_s, seq=frame.seq, generation=frame.generation, n_samples=len(rev),
+                   n_valid=rev.n_valid, pose=frame.pose, goal_xy=frame.goal_xy, obs=frame.obs, n_bins=frame.n_bins,
+                   action=frame.action, q=frame.q, proposed=frame.proposed, command=frame.command, stop=frame.stop,
+                   latency_ms=frame.latency_ms)
+
     def write(
         self,
         *,
