@@ -1,0 +1,329 @@
+"""The live view (runtime/flight/live.py) against an independent client: the `websockets` package's sync client
+speaking `foxglove.websocket.v1`, and raw sockets where a client must misbehave (never read, send garbage).
+
+Message counts, not timings: the rate limit is checked with a fake clock; "dropped while decisions keep coming"
+by the decisions that went on being handed over after the client stopped reading.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import socket
+import struct
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import websockets.exceptions
+from websockets.sync.client import connect
+
+from runtime.contract import PolicyContract
+from runtime.flight import websocket as ws
+from runtime.flight.channels import CHANNELS, points_to_samples
+from runtime.flight.live import LiveServer, LiveServerError, daemon_live_server, parse_address
+from runtime.lidar.revolution import Revolution
+from runtime.telemetry import DecisionFrame, Event
+from tests.waits import wait_until
+
+SUB = ["foxglove.websocket.v1"]
+CONTRACT = PolicyContract()
+SCHEMA_OF = {c.topic: c.schema for c in CHANNELS}
+
+
+def make_frame(i: int, t_s: float = 100.0) -> DecisionFrame:
+    n = 360
+    angle = np.linspace(0.0, 359.0, n)
+    dist = np.where(np.arange(n) % 7 == 0, 0.0, 1000.0 + np.arange(n))
+    rev = Revolution(angle_deg=angle, distance_mm=dist, quality=np.where(dist > 0, 47, 0).astype(np.int16),
+                     t_s=t_s - 0.125 + np.arange(n) * 0.125 / n, t_complete_s=t_s)
+    nb = CONTRACT.observation.n_bins
+    obs = np.concatenate([np.full(nb, 0.5, np.float32), np.zeros(CONTRACT.observation.obs_size - nb, np.float32)])
+    return DecisionFrame(i=i, t_s=t_s, seq=i, generation=0, revolution=rev, new_scan=None, obs=obs, n_bins=nb,
+                         pose=(0.1 * i, 0.0, 0.0), goal_xy=(2.0, 0.0), action=2,
+                         q=np.arange(5, dtype=np.float32), proposed=(0.2, 0.0), command=(0.2, 0.0), stop=None,
+                         latency_ms=1.5, stages_ms={"policy": 0.3}, t_written_s=t_s + 0.0015)
+
+
+class FakeClock:
+    def __init__(self, t: float = 1000.0):
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@pytest.fixture
+def server():
+    srv = daemon_live_server("127.0.0.1:0", 10.0, CONTRACT).start()
+    srv.open({"model": {"path": "m.onnx"}})
+    yield srv
+    srv.close()
+
+
+def uri(srv: LiveServer) -> str:
+    return f"ws://127.0.0.1:{srv.port}"
+
+
+def hello(client, model: str | None = None) -> dict[str, dict]:
+    """serverInfo (naming `model` if given), then the advertise; returns the channels by topic."""
+    info = json.loads(client.recv(timeout=5))
+    assert info["op"] == "serverInfo" and info["name"] == "lidarpilot"
+    assert model is None or info["metadata"]["model"] == model
+    adv = json.loads(client.recv(timeout=5))
+    assert adv["op"] == "advertise"
+    return {c["topic"]: c for c in adv["channels"]}
+
+
+def data_message(raw: bytes) -> tuple[int, int, dict]:
+    assert isinstance(raw, bytes) and raw[0] == 0x01, raw[:16]
+    sid, ts = struct.unpack_from("<IQ", raw, 1)
+    return sid, ts, json.loads(raw[13:])
+
+
+def check_schema(value, schema: dict, where: str = "$") -> None:
+    """The parts of JSON Schema the channels use: type (or a list of types), properties, required, items."""
+    types = schema.get("type")
+    if types is not None:
+        kinds = {"object": dict, "array": list, "string": str, "integer": int, "number": (int, float),
+                 "null": type(None), "boolean": bool}
+        allowed = types if isinstance(types, list) else [types]
+        assert any(isinstance(value, kinds[t]) and not (t in ("integer", "number") and isinstance(value, bool))
+                   for t in allowed), f"{where}: {value!r:.60} is not {types}"
+    if isinstance(value, dict):
+        for key in schema.get("required", ()):
+            assert key in value, f"{where}: '{key}' missing"
+        for key, sub in schema.get("properties", {}).items():
+            if key in value:
+                check_schema(value[key], sub, f"{where}.{key}")
+    if isinstance(value, list) and "items" in schema:
+        for k, v in enumerate(value):
+            check_schema(v, schema["items"], f"{where}[{k}]")
+
+
+# -- RFC 6455 pieces -------------------------------------------------------------------------------
+def test_accept_key_is_rfc_6455s_example():
+    assert ws.accept_key("dGhlIHNhbXBsZSBub25jZQ==") == "s3pPLMBiTxaQ9kYGzzhZRbK+xOo="
+
+
+def masked(opcode: int, payload: bytes, fin: bool = True, mask: bytes = b"\x11\x22\x33\x44") -> bytes:
+    n = len(payload)
+    head = bytes([(0x80 if fin else 0) | opcode])
+    head += bytes([0x80 | n]) if n < 126 else bytes([0x80 | 126]) + struct.pack("!H", n)
+    return head + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
+
+
+def test_reader_joins_fragments_around_a_ping_fed_byte_by_byte():
+    data = (masked(ws.OP_TEXT, b"hel", fin=False) + masked(ws.OP_PING, b"p") + masked(ws.OP_CONT, b"lo ", fin=False)
+            + masked(ws.OP_CONT, "wörld".encode(), fin=True) + masked(ws.OP_BINARY, bytes(300)))
+    reader = ws.FrameReader()
+    out = []
+    for b in data:
+        out += reader.feed(bytes([b]))
+    assert out == [(ws.OP_PING, b"p"), (ws.OP_TEXT, "hello wörld".encode()), (ws.OP_BINARY, bytes(300))]
+
+
+@pytest.mark.parametrize("data, code", [
+    (bytes([0x81, 0x01, 0x41]), 1002),  # unmasked
+    (masked(ws.OP_CONT, b"x"), 1002),  # nothing to continue
+    (masked(ws.OP_PING, b"x", fin=False), 1002),  # fragmented control frame
+    (masked(0x3, b"x"), 1002),  # reserved opcode
+    (masked(ws.OP_TEXT, b"\xff\xfe"), 1007),  # not UTF-8
+    (masked(ws.OP_BINARY, bytes(2000)), 1009),  # over the reader's limit below
+])
+def test_reader_refuses_broken_frames(data, code):
+    with pytest.raises(ws.ProtocolError) as e:
+        ws.FrameReader(max_message_bytes=1000).feed(data)
+    assert e.value.code == code
+
+
+def test_server_frames_use_the_three_length_forms():
+    for n, head_len in ((125, 2), (126, 4), (70000, 10)):
+        f = ws.encode_frame(ws.OP_BINARY, bytes(n))
+        assert len(f) == head_len + n and f[0] == 0x82
+
+
+@pytest.mark.parametrize("text, addr", [("8765", ("127.0.0.1", 8765)), ("0.0.0.0:9", ("0.0.0.0", 9)),
+                                        ("[::1]:80", ("::1", 80)), ("localhost:0", ("localhost", 0))])
+def test_parse_address(text, addr):
+    assert parse_address(text) == addr
+
+
+@pytest.mark.parametrize("text", ["", "x", "1:2:3", ":80", "host:65536", "host:-1", "host:8o"])
+def test_parse_address_refuses(text):
+    with pytest.raises(ValueError, match="live"):
+        parse_address(text)
+
+
+# -- the protocol ----------------------------------------------------------------------------------
+def test_advertise_subscribe_messages_unsubscribe(server):
+    with connect(uri(server), subprotocols=SUB, open_timeout=5) as client:
+        assert client.subprotocol == "foxglove.websocket.v1"
+        channels = hello(client, model="m.onnx")
+        assert set(channels) == {c.topic for c in CHANNELS}
+        for c in CHANNELS:
+            adv = channels[c.topic]
+            assert (adv["encoding"], adv["schemaEncoding"], adv["schemaName"]) == ("json", "jsonschema", c.schema_name)
+            assert json.loads(adv["schema"]) == c.schema
+        dec, pts = channels["/policy/decision"]["id"], channels["/lidar/points"]["id"]
+        client.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": dec},
+                                                                     {"id": 9, "channelId": pts}]}))
+        wait_until(lambda: server._subscribed == {dec, pts}, 5.0, "the subscriptions seen")
+        frame = make_frame(3)
+        server.decision(frame)
+        got = {}
+        for _ in range(2):
+            sid, ts, msg = data_message(client.recv(timeout=5))
+            got[sid] = (ts, msg)
+        assert set(got) == {7, 9}
+        ts, decision = got[7]
+        check_schema(decision, SCHEMA_OF["/policy/decision"])
+        assert decision["i"] == 3 and decision["action"] == 2 and decision["q"] == [0, 1, 2, 3, 4]
+        assert ts == server._ns(frame.t_s)  # the decision's time, as Unix ns
+        ts, cloud = got[9]
+        check_schema(cloud, SCHEMA_OF["/lidar/points"])
+        angle, dist, _q, _new, _t = points_to_samples(cloud)
+        np.testing.assert_array_equal(dist, frame.revolution.distance_mm)
+        assert base64.b64decode(cloud["data"])  # packed points, not empty
+        client.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [7, 9]}))
+        wait_until(lambda: not server._subscribed, 5.0, "the unsubscription seen")
+        server.decision(make_frame(4, 200.0))
+        client.ping()  # the pong comes after anything sent before it: nothing was
+        with pytest.raises(TimeoutError):
+            client.recv(timeout=0.3)
+    assert server.stats()["messages_sent"] == 2
+
+
+def test_events_and_bad_subscriptions_get_answers(server):
+    with connect(uri(server), subprotocols=SUB, open_timeout=5) as client:
+        ev_id = hello(client)["/events"]["id"]
+        client.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": 999}]}))
+        assert "no channel 999" in json.loads(client.recv(timeout=5))["message"]
+        client.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": ev_id}]}))
+        client.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": ev_id}]}))
+        assert json.loads(client.recv(timeout=5))["message"] == "subscription id 1 is in use"
+        client.send(json.dumps({"op": "subscribe", "subscriptions": 5}))
+        assert json.loads(client.recv(timeout=5))["level"] == 2
+        client.send(json.dumps({"op": "getParameters"}))
+        assert "not supported" in json.loads(client.recv(timeout=5))["message"]
+        server.event(Event(100.0, "stop", "warning", "obstacle", "stop: obstacle"))
+        sid, _ts, log_msg = data_message(client.recv(timeout=5))
+        assert sid == 1 and log_msg["name"] == "obstacle" and log_msg["level"] == 3
+
+
+def test_a_client_without_the_subprotocol_is_refused(server):
+    with pytest.raises(websockets.exceptions.InvalidStatus) as e:
+        connect(uri(server), subprotocols=["other.v1"], open_timeout=5)
+    assert e.value.response.status_code == 400
+    assert b"foxglove.websocket.v1 required" in e.value.response.body
+
+
+def test_a_protocol_violation_closes_that_client_only(server):
+    with connect(uri(server), subprotocols=SUB, open_timeout=5) as good:
+        hello(good)
+        raw = socket.create_connection(("127.0.0.1", server.port), timeout=5)
+        raw.sendall(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                    b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n"
+                    b"Sec-WebSocket-Protocol: foxglove.websocket.v1\r\n\r\n")
+        raw.sendall(bytes([0x81, 0x02]) + b"hi")  # unmasked: RFC 6455 says close
+        got = b""
+        while b"\x88" not in got[-40:]:
+            chunk = raw.recv(65536)
+            assert chunk, "closed without a close frame"
+            got += chunk
+        close = got[got.rindex(b"\x88"):]
+        assert struct.unpack("!H", close[2:4])[0] == 1002
+        raw.close()
+        good.ping().wait(5)  # the other client is still served
+
+
+# -- bounds ----------------------------------------------------------------------------------------
+def test_rate_limit_holds_per_channel_by_count():
+    clock = FakeClock()
+    srv = daemon_live_server("127.0.0.1:0", 10.0, CONTRACT, clock=clock).start()
+    try:
+        with connect(uri(srv), subprotocols=SUB, open_timeout=5) as client:
+            ch = hello(client)
+            ids = {ch[t]["id"]: t for t in ("/policy/decision", "/robot/pose")}
+            client.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": k, "channelId": k} for k in ids]}))
+            wait_until(lambda: len(srv._subscribed) == 2, 5.0, "subscribed")
+            for i in range(100):  # 100 decisions over 1 s of the fake clock: 100 Hz against 10 Hz
+                clock.t = 1000.0 + i * 0.01
+                srv.decision(make_frame(i, clock.t))
+            counts = dict.fromkeys(ids, 0)
+            frames = set()
+            while sum(counts.values()) < 20:
+                sid, _ts, msg = data_message(client.recv(timeout=5))
+                counts[sid] += 1
+                if ids[sid] == "/policy/decision":
+                    frames.add(msg["i"])
+            assert counts == dict.fromkeys(ids, 10)
+            assert frames == set(range(0, 100, 10))
+            with pytest.raises(TimeoutError):
+                client.recv(timeout=0.3)
+        st = srv.stats()
+        assert st["frames_rate_limited"] == 90 and st["frames_sent"] == 10 and st["frames_overtaken"] == 0
+    finally:
+        srv.close()
+
+
+def test_a_client_that_never_reads_is_dropped_while_decisions_go_on():
+    srv = daemon_live_server("127.0.0.1:0", 1e6, CONTRACT, max_queue_bytes=256 << 10, socket_sndbuf=16 << 10).start()
+    try:
+        sleeper = socket.socket()
+        sleeper.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        sleeper.connect(("127.0.0.1", srv.port))
+        key = base64.b64encode(os.urandom(16))
+        sleeper.sendall(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                        b"Sec-WebSocket-Key: " + key + b"\r\nSec-WebSocket-Version: 13\r\n"
+                        b"Sec-WebSocket-Protocol: foxglove.websocket.v1\r\n\r\n")
+        sleeper.sendall(masked(ws.OP_TEXT, json.dumps({"op": "subscribe", "subscriptions": [
+            {"id": i, "channelId": i + 1} for i in range(len(CHANNELS))]}).encode()))
+        wait_until(lambda: len(srv._subscribed) == len(CHANNELS), 5.0, "subscribed")
+        with connect(uri(srv), subprotocols=SUB, open_timeout=5) as reader:
+            dec = hello(reader)["/policy/decision"]["id"]
+            reader.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 0, "channelId": dec}]}))
+            wait_until(lambda: sum(len(c.by_channel) for c in srv._clients) == len(CHANNELS) + 1, 5.0, "both")
+            handed = 0
+            while srv.stats()["clients_dropped"] == 0:
+                assert handed < 2000, "the sleeping client was never dropped"
+                srv.decision(make_frame(handed, 100.0 + handed))  # ~10 kB of messages each to the sleeper
+                handed += 1
+                if handed % 16 == 0:  # let the server thread encode what was handed over
+                    wait_until(lambda h=handed: srv.stats()["frames_sent"] + srv.stats()["frames_overtaken"] >= h,
+                               5.0, "frames encoded")
+            for k in range(5):  # decisions go on after the drop, and reach the reading client
+                srv.decision(make_frame(handed + k, 5000.0 + k))
+            seen = []
+            while not seen or seen[-1] != handed + 4:
+                seen.append(data_message(reader.recv(timeout=5))[2]["i"])
+        st = srv.stats()
+        assert st["clients_dropped"] == 1 and st["clients_total"] == 2
+        sleeper.close()
+    finally:
+        srv.close()
+
+
+def test_a_port_in_use_is_a_one_line_error(server):
+    with pytest.raises(LiveServerError, match=rf"live 127.0.0.1:{server.port}: cannot listen: the port is already in use"):
+        daemon_live_server(f"127.0.0.1:{server.port}", 10.0, CONTRACT).start()
+
+
+def test_run_with_a_port_in_use_exits_2_before_any_device(server, tmp_path):
+    model = os.path.join(os.path.dirname(__file__), "..", "..", "models", "paper-room.onnx")
+    proc = subprocess.run([sys.executable, "-m", "runtime.cli", "run", "--model", model, "--lidar", "/dev/null/x",
+                           "--base", "kobuki:/dev/null/y", "--goal", "1,0", "--live", f"127.0.0.1:{server.port}"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert f"live 127.0.0.1:{server.port}: cannot listen: the port is already in use" in proc.stderr
+    assert "Traceback" not in proc.stderr and "waiting for lidar" not in proc.stderr
+
+
+def test_binding_beyond_loopback_is_a_warning(caplog):
+    srv = daemon_live_server("0.0.0.0:0", 10.0, CONTRACT)
+    with caplog.at_level("WARNING", logger="lidarpilot.live"):
+        srv.start()
+    srv.close()
+    assert any("reachable from the network" in r.getMessage() for r in caplog.records)
