@@ -186,6 +186,9 @@ def build_run_parser() -> argparse.ArgumentParser:
     ap.add_argument("--log-level", choices=config_mod.LOG_LEVELS, help="default info")
     ap.add_argument("--startup-timeout", metavar="S", type=float, help="wait this long for the devices (default 30)")
     ap.add_argument("--max-decisions", metavar="N", type=int, help="exit 0 after N decisions (benchmarks)")
+    ap.add_argument("--live", metavar="[HOST:]PORT",
+                    help="serve a live view over the Foxglove WebSocket protocol (docs/live.md); HOST defaults to "
+                    "127.0.0.1, this machine only")
     return ap
 
 
@@ -211,6 +214,7 @@ def prepare_run(argv: list[str]) -> config_mod.DaemonConfig:
         "log_level": args.log_level,
         "startup_timeout_s": args.startup_timeout,
         "max_decisions": args.max_decisions,
+        "live": args.live,
     }
     cfg = config_mod.load_config(args.config, overrides)
     cfg.require_runnable()
@@ -300,23 +304,37 @@ def run_command(argv: list[str]) -> int:
             policy = Policy.load(cfg.model, cfg.lidar, supervisor=cfg.supervisor)
         except PolicyError as e:
             return _fail(str(e), cfg)
-        return execute_run(cfg, policy, signals)
+        sinks = []
+        if cfg.live:  # listening before any device is opened: a port in use is bad input (exit 2)
+            from runtime.flight.live import LiveServerError, daemon_live_server
+
+            try:
+                sinks.append(daemon_live_server(cfg.live, cfg.live_rate_hz, policy.contract).start())
+            except LiveServerError as e:
+                return _fail(str(e), cfg)
+        try:
+            return execute_run(cfg, policy, signals, sinks=sinks)
+        finally:
+            for sink in sinks:
+                sink.close()
     finally:
         signals.restore()
 
 
-def execute_run(cfg: config_mod.DaemonConfig, policy, signals: StopSignals | None = None) -> int:
+def execute_run(cfg: config_mod.DaemonConfig, policy, signals: StopSignals | None = None, *,
+                sinks: list | tuple = ()) -> int:
     """Run the daemon with a loaded policy until a signal or an exit condition; write the report.
 
     signals: the handlers `run_command` installed before loading the policy (a signal already received
-    stops the daemon before it drives); None installs them here (the benchmark's entry)."""
+    stops the daemon before it drives); None installs them here (the benchmark's entry). sinks: started
+    runtime.telemetry Sinks besides the flight record (the live view)."""
     from runtime.daemon import Daemon
 
     own = signals is None
     if signals is None:
         signals = StopSignals().install()
     try:
-        daemon = Daemon(cfg, policy)
+        daemon = Daemon(cfg, policy, sinks=sinks)
         signals.attach(daemon)
         try:
             code = daemon.run()

@@ -16,6 +16,8 @@ Layout (every section and key optional except where the daemon needs a value; fl
     log_level = "info"                   # --log-level
     startup_timeout_s = 30.0             # --startup-timeout
     max_decisions = 0                    # --max-decisions (0: no limit)
+    live = ""                            # --live [HOST:]PORT (the Foxglove live view; "": off)
+    live_rate_hz = 10.0                  # messages per channel per second at most, in the live view
 
     [lidar]   device, baudrate, model, mount_yaw_deg, ...   (LidarSettings)
     [base]    device, kind, wheel_track_m, ...                (BaseSettings)
@@ -274,6 +276,11 @@ class DaemonConfig:
     startup_timeout_s: float = field(default=30.0, metadata=_num(0.0, MAX_STARTUP_S))
     max_decisions: int = field(default=0, metadata=_num(0, MAX_DECISIONS, integer=True))
     """Exit 0 after this many decisions (0: run until signalled); for benchmarks and tests."""
+    live: str = ""
+    """'[HOST:]PORT' of the live view (runtime/flight/live.py, docs/live.md); "": none. HOST defaults to
+    127.0.0.1 (this machine only); another address is logged as a warning."""
+    live_rate_hz: float = field(default=10.0, metadata=_num(0.1, 1000.0))
+    """At most this many messages per channel per second in the live view."""
     lidar: LidarSettings = field(default_factory=LidarSettings)
     base: BaseSettings = field(default_factory=BaseSettings)
     supervisor: SupervisorSettings = field(default_factory=SupervisorSettings)
@@ -391,6 +398,13 @@ def _coerce(f: dataclasses.Field, value: Any, where: str, name: str) -> Any:
             raise ConfigError(f"{bad} must be one of {', '.join(LOG_LEVELS)}, got {value!r}")
         if name == "realtime.gc" and value not in GC_MODES:
             raise ConfigError(f"{bad} must be one of {', '.join(GC_MODES)}, got {value!r}")
+        if name == "live" and value:
+            from runtime.flight.live import parse_address
+
+            try:
+                parse_address(value, what=bad)
+            except ValueError as e:
+                raise ConfigError(str(e)) from None
         if name == "on_record_error" and value.lower() not in RECORD_ERROR_ACTIONS:
             raise ConfigError(f"{bad} must be one of {', '.join(RECORD_ERROR_ACTIONS)}, got {value!r}")
         return value.lower() if name in ("log_level", "on_record_error") else value

@@ -307,7 +307,8 @@ def test_a_client_that_never_reads_is_dropped_while_decisions_go_on():
 
 
 def test_a_port_in_use_is_a_one_line_error(server):
-    with pytest.raises(LiveServerError, match=rf"live 127.0.0.1:{server.port}: cannot listen: the port is already in use"):
+    message = rf"live 127.0.0.1:{server.port}: cannot listen: the port is already in use"
+    with pytest.raises(LiveServerError, match=message):
         daemon_live_server(f"127.0.0.1:{server.port}", 10.0, CONTRACT).start()
 
 
@@ -327,3 +328,57 @@ def test_binding_beyond_loopback_is_a_warning(caplog):
         srv.start()
     srv.close()
     assert any("reachable from the network" in r.getMessage() for r in caplog.records)
+
+
+# -- with the real daemon and the emulators --------------------------------------------------------
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def connect_when_up(url: str, timeout_s: float = 30.0, proc: subprocess.Popen | None = None):
+    """The first connection that succeeds (the process is still starting)."""
+    found = []
+
+    def attempt() -> bool:
+        assert proc is None or proc.poll() is None, f"exited {proc.returncode} before serving"
+        try:
+            found.append(connect(url, subprotocols=SUB, open_timeout=2))
+        except OSError:
+            return False
+        return True
+
+    wait_until(attempt, timeout_s, f"a live view at {url}", poll_s=0.1)
+    return found[0]
+
+
+@pytest.mark.hil
+@pytest.mark.timeout(120)
+def test_a_real_daemon_serves_its_decisions(tmp_path):
+    from tests.policy_models import make_goal_seeking_model
+    from tests.runtime.live_loop import LiveLoop
+
+    model = make_goal_seeking_model(tmp_path / "g.onnx")
+    port = free_port()
+    with LiveLoop(tmp_path / "loop") as loop:
+        d = loop.start(model, args=["--live", f"127.0.0.1:{port}", "--max-decisions", "60"])
+        with connect_when_up(f"ws://127.0.0.1:{port}", proc=d.proc) as client:
+            ch = hello(client)
+            subs = {1: "/policy/decision", 2: "/lidar/points", 3: "/robot/pose"}
+            client.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": k, "channelId": ch[t]["id"]} for k, t in subs.items()]}))
+            got: dict[str, list[dict]] = {t: [] for t in subs.values()}
+            while len(got["/policy/decision"]) < 5:
+                sid, ts, msg = data_message(client.recv(timeout=20))
+                check_schema(msg, SCHEMA_OF[subs[sid]])
+                got[subs[sid]].append(msg)
+            is_ = [m["i"] for m in got["/policy/decision"]]
+            assert is_ == sorted(is_) and len(set(is_)) == len(is_)
+            assert all(m["n_bins"] == 181 and m["command"] is not None for m in got["/policy/decision"])
+            assert all(len(points_to_samples(m)[0]) > 100 for m in got["/lidar/points"])
+        assert d.wait(60) == 0, d.stderr
+    live = [s for s in d.report()["sinks"] if s["kind"] == "LiveServer"]
+    assert len(live) == 1 and live[0]["clients_total"] == 1 and live[0]["messages_sent"] >= 15, live
+    assert live[0]["error"] is None and live[0]["clients_dropped"] == 0
+    assert f"live view on ws://127.0.0.1:{port}" in d.stderr
