@@ -39,7 +39,8 @@ class Emulation:
 
     base: an object with `service(t_s) -> list[str]`, `last_command -> (v, omega)` and `close()` (a
     KobukiEmulator or an ArduinoEmulator), or None for a lidar alone. log: a text file for the ground-truth
-    JSON lines, or None.
+    JSON lines, or None. on_step: called with the Simulation after each step (the live view's true pose:
+    sim/devices/live_truth.py); it must return at once.
     """
 
     def __init__(
@@ -52,6 +53,7 @@ class Emulation:
         chunk_s: float | None = None,
         log: IO[str] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        on_step: Callable[[object], None] | None = None,
     ):
         if not speed > 0 or not math.isfinite(speed):
             raise ValueError(f"speed must be a positive number, got {speed!r}")
@@ -65,6 +67,7 @@ class Emulation:
                              f"every 20 ms, the base a frame every 20 ms), got {self.chunk_s * 1000:g} ms")
         self.log = log
         self._clock = clock
+        self._on_step = on_step
         self.steps = 0
         self.lag_resets = 0
         self._events: list[str] = []
@@ -95,6 +98,8 @@ class Emulation:
         if self.log is not None and t >= self._next_log_t - 1e-9:
             self._write_log(t)
             self._next_log_t = t + LOG_PERIOD_S
+        if self._on_step is not None:
+            self._on_step(self.sim)
 
     def _write_log(self, t: float) -> None:
         x, y, yaw = self.sim.pose

@@ -67,10 +67,10 @@ def uri(srv: LiveServer) -> str:
     return f"ws://127.0.0.1:{srv.port}"
 
 
-def hello(client, model: str | None = None) -> dict[str, dict]:
+def hello(client, model: str | None = None, name: str = "lidarpilot") -> dict[str, dict]:
     """serverInfo (naming `model` if given), then the advertise; returns the channels by topic."""
     info = json.loads(client.recv(timeout=5))
-    assert info["op"] == "serverInfo" and info["name"] == "lidarpilot"
+    assert info["op"] == "serverInfo" and info["name"] == name
     assert model is None or info["metadata"]["model"] == model
     adv = json.loads(client.recv(timeout=5))
     assert adv["op"] == "advertise"
@@ -382,3 +382,52 @@ def test_a_real_daemon_serves_its_decisions(tmp_path):
     assert len(live) == 1 and live[0]["clients_total"] == 1 and live[0]["messages_sent"] >= 15, live
     assert live[0]["error"] is None and live[0]["clients_dropped"] == 0
     assert f"live view on ws://127.0.0.1:{port}" in d.stderr
+
+
+@pytest.mark.hil
+@pytest.mark.timeout(90)
+def test_emulate_live_serves_the_world_and_the_true_pose(tmp_path):
+    from harness.closed_loop import lidarpilot_cmd, read_first_line, terminate
+    from sim.devices.live_truth import TRUTH_CHANNELS
+    from sim.world.world import paper_world
+
+    schema_of = {c.topic: c.schema for c in TRUTH_CHANNELS}
+    port = free_port()
+    emu = subprocess.Popen(lidarpilot_cmd() + ["emulate", "--world", "paper", "--pose=-1.4,0,0", "--no-base",
+                                               "--live", f"127.0.0.1:{port}"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert "lidar" in json.loads(read_first_line(emu, 30.0))
+        with connect_when_up(f"ws://127.0.0.1:{port}", proc=emu) as client:
+            ch = hello(client, name="lidarpilot emulate")
+            assert {t: c["schemaName"] for t, c in ch.items()} == {
+                "/sim/scene": "foxglove.SceneUpdate", "/sim/pose": "foxglove.PoseInFrame",
+                "/tf": "foxglove.FrameTransform"}
+            client.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": 10, "channelId": ch["/sim/scene"]["id"]}, {"id": 11, "channelId": ch["/sim/pose"]["id"]},
+                {"id": 12, "channelId": ch["/tf"]["id"]}]}))
+            got: dict[int, list[dict]] = {10: [], 11: [], 12: []}
+            while not (got[10] and len(got[11]) >= 3 and got[12]):
+                sid, _ts, msg = data_message(client.recv(timeout=10))
+                check_schema(msg, schema_of[{10: "/sim/scene", 11: "/sim/pose", 12: "/tf"}[sid]])
+                got[sid].append(msg)
+        (entity,) = got[10][0]["entities"]
+        world = paper_world()
+        assert entity["frame_id"] == "world" and len(entity["cubes"]) == 4  # the room's walls
+        assert sorted((c["pose"]["position"]["x"], c["pose"]["position"]["y"], c["size"]["x"] / 2)
+                      for c in entity["cylinders"]) == sorted((c.x, c.y, c.radius) for c in world.cylinders)
+        pose = got[11][-1]
+        assert pose["frame_id"] == "world"
+        assert abs(pose["pose"]["position"]["x"] + 1.4) < 1e-6 and abs(pose["pose"]["position"]["y"]) < 1e-6
+        tf = got[12][-1]
+        assert (tf["parent_frame_id"], tf["child_frame_id"]) == ("world", "sim_base_link")
+    finally:
+        terminate(emu)
+    assert emu.returncode == 0, emu.stderr.read()
+
+
+def test_emulate_live_port_in_use_exits_2(server):
+    proc = subprocess.run([sys.executable, "-m", "sim.devices.cli", "--world", "paper", "--pose=0,0,0", "--no-base",
+                           "--live", f"127.0.0.1:{server.port}"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "already in use" in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.stdout == ""  # no device was served
