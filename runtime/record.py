@@ -385,6 +385,8 @@ class ReplayResult:
     """The first MAX_KEPT_DIFFERENCES differing decisions."""
     n_differing: int = 0
     max_abs_q_diff: float = 0.0
+    warnings: list[str] = field(default_factory=list)
+    """Said on stderr beside the result (an MCAP record cut short: runtime/flight/replay.py)."""
 
     def to_dict(self, limit: int = 20) -> dict[str, Any]:
         return {
@@ -392,7 +394,13 @@ class ReplayResult:
             "differing": self.n_differing,
             "max_abs_q_diff": self.max_abs_q_diff,
             "first_differences": self.differing[:limit],
+            "warnings": list(self.warnings),
         }
+
+    def summary(self) -> str:
+        """The last line `lidarpilot replay` prints."""
+        return (f"{self.decisions} decisions replayed, {self.n_differing} differ "
+                f"(max |dq| {self.max_abs_q_diff:.3g})")
 
 
 def replay(record_path: str | Path, policy, *, atol: float = 1e-5, rtol: float = 1e-5) -> ReplayResult:
@@ -447,11 +455,17 @@ def _difference(rec: RecordedDecision, action: int | None, q: np.ndarray | None,
 EXIT_REPRODUCED = 0
 EXIT_DIFFERS = 1
 EXIT_BAD_INPUT = 2
-_EPILOG = """exit status:
-  0  every decision reproduced
+_EPILOG = """The record's format is read from its first bytes: MCAP (v2, the default of `run --record`) or JSON
+lines (v1). --rebin (MCAP only) rebuilds each observation from the raw samples with the model's contract: with the
+recorded contract they must come out bit-identical; with another one the share of decisions whose action
+equals the recorded one is the agreement (docs/replay.md).
+
+exit status:
+  0  every decision reproduced (with --rebin and another contract: every action agrees)
   1  some decision differs (listed)
   2  bad input: the model or the record cannot be read or is malformed (one line naming the file and line),
-     or the model's observation spec differs from the recorded one"""
+     the model's observation spec differs from the recorded one (without --rebin), or --rebin on a v1 record
+A record cut short (a killed daemon) is replayed to its last complete decision, with a warning line."""
 
 
 class _ReplayParser(argparse.ArgumentParser):
@@ -467,11 +481,14 @@ def replay_command(argv: list[str]) -> int:
 
     ap = _ReplayParser(prog="lidarpilot replay", epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
                        description="Re-run a flight record's decisions offline through a model.")
-    ap.add_argument("record", help="flight record written by `lidarpilot run --record FILE`")
+    ap.add_argument("record", help="flight record written by `lidarpilot run --record FILE` (MCAP or JSON lines)")
     ap.add_argument("--model", required=True, help="ONNX model to replay with")
     ap.add_argument("--atol", type=float, default=1e-5, help="Q-value tolerance, absolute (default 1e-5)")
     ap.add_argument("--rtol", type=float, default=1e-5, help="Q-value tolerance, relative (default 1e-5)")
     ap.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    ap.add_argument("--rebin", action="store_true",
+                    help="build each observation again from the raw samples with the model's contract (an MCAP "
+                         "record only; docs/replay.md)")
     try:
         args = ap.parse_args(argv)
     except SystemExit as e:
@@ -481,18 +498,22 @@ def replay_command(argv: list[str]) -> int:
             if not (math.isfinite(getattr(args, name)) and getattr(args, name) >= 0):
                 raise RecordError(f"--{name} must be a finite number >= 0, got {getattr(args, name)!r}")
         policy = Policy.load(args.model)
-        result = replay(args.record, policy, atol=args.atol, rtol=args.rtol)
+        from runtime.flight.replay import replay_file  # either format, by the file's first bytes
+
+        result = replay_file(args.record, policy, rebin=args.rebin, atol=args.atol, rtol=args.rtol)
     except (PolicyError, RecordError) as e:
         print(f"lidarpilot replay: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    for w in result.warnings:
+        print(f"lidarpilot replay: warning: {w}", file=sys.stderr)
     if args.json:
         print(json.dumps(result.to_dict(), sort_keys=True))
     else:
         for d in result.differing[:20]:
             print(f"decision {d['i']}: recorded action {d['recorded_action']}, replayed {d['replayed_action']}"
-                  + (f", max |dq| {d['max_abs_q_diff']:.3g}" if "max_abs_q_diff" in d else ""))
+                  + (f", max |dq| {d['max_abs_q_diff']:.3g}" if "max_abs_q_diff" in d else "")
+                  + (f"; {d['observation']}" if "observation" in d else ""))
         if result.n_differing > 20:
             print(f"... and {result.n_differing - 20} more")
-        print(f"{result.decisions} decisions replayed, {result.n_differing} differ "
-              f"(max |dq| {result.max_abs_q_diff:.3g})")
+        print(result.summary())
     return EXIT_DIFFERS if result.n_differing else EXIT_REPRODUCED
