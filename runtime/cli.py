@@ -26,6 +26,7 @@ BENCH_GROUP = "lidarpilot.benchmarks"
 BUILTIN = {
     "run": "the on-robot daemon: lidar + ONNX policy + supervisor -> base",
     "replay": "re-run a flight record's decisions offline through a model",
+    "record": "flight record tools: lidarpilot record check FILE",
     "bench": "benchmarks: lidarpilot bench NAME|all [args]",
 }
 # Which extra provides a module that an entry point may need (the robot's base install has none of them).
@@ -120,6 +121,10 @@ def main(argv: list[str] | None = None) -> int:
         from runtime.record import replay_command
 
         return replay_command(rest)
+    if name == "record":
+        from runtime.flight.check import record_command
+
+        return record_command(rest)
     if name == "bench":
         return bench_command(rest)
     eps = _entry_points(COMMANDS_GROUP)

@@ -34,6 +34,8 @@ HEADER_NAME = "lidarpilot"
 """The Metadata record holding our header."""
 MAX_RECORD_BYTES = 256 << 20
 """Longest record read into memory (our chunks are ~1 s of data, well under 1 MiB each): a longer one is refused."""
+MAX_METADATA_KEPT = 1000
+"""Metadata records `messages()` keeps (ours: the header and one per lidar identified)."""
 _FOOTER_BYTES = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, summary_crc
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 _RECORD_HEAD = struct.Struct("<BQ")
@@ -72,6 +74,8 @@ class RecordCheck:
     truncated_at_offset: int | None = None
     cut_reason: str | None = None
     header: dict[str, Any] = field(default_factory=dict)
+    lidar_setups: list[dict[str, Any]] = field(default_factory=list)
+    """Each "lidar_setup" Metadata record (the device identified, after each reconnect), values parsed."""
 
     @property
     def bytes_lost(self) -> int:
@@ -88,7 +92,7 @@ class RecordCheck:
                 "unreadable_decisions": self.unreadable_decisions, "chunks": self.chunks,
                 "t_first_ns": self.t_first_ns, "t_last_ns": self.t_last_ns, "span_s": self.span_s,
                 "truncated_at_offset": self.truncated_at_offset, "bytes_lost": self.bytes_lost,
-                "cut_reason": self.cut_reason}
+                "cut_reason": self.cut_reason, "lidar_setups": self.lidar_setups}
 
 
 class _Cut(Exception):
@@ -181,6 +185,8 @@ class RecordFile:
         self.library = ""
         self.truncated_at_offset: int | None = None
         self.cut_reason: str | None = None
+        self.metadata: list[tuple[str, dict[str, str]]] = []
+        self.chunks_read = 0
         self._schemas: dict[int, tuple[str, str]] = {}
         self._channels: dict[int, tuple[str, int, str]] = {}
         try:
@@ -268,13 +274,7 @@ class RecordFile:
     def _header(self, data: bytes, offset: int) -> dict[str, Any]:
         body = _Body(data, offset, self._error)
         body.string()
-        out: dict[str, Any] = {}
-        for k, v in body.string_map().items():
-            try:
-                out[k] = json.loads(v)
-            except ValueError:
-                out[k] = v  # a plain string value
-        return out
+        return _parse_values(body.string_map())
 
     # -- records ------------------------------------------------------------------------------------
     def _read_record(self, offset: int, skip_body_of: tuple[int, ...] = ()) -> tuple[int, bytes, int] | None:
@@ -356,6 +356,8 @@ class RecordFile:
         wanted = None if topics is None else set(topics)
         self.truncated_at_offset, self.cut_reason = None, None
         self.chunks_read = 0
+        self.metadata: list[tuple[str, dict[str, str]]] = []
+        """The Metadata records passed so far (name, values as written), the first MAX_METADATA_KEPT."""
         offset = self._data_start
         while True:
             try:
@@ -386,6 +388,9 @@ class RecordFile:
                 self._schema(data, offset)
             elif op == Op.CHANNEL:
                 self._channel(data, offset)
+            elif op == Op.METADATA and len(self.metadata) < MAX_METADATA_KEPT:
+                body = _Body(data, offset, self._error)
+                self.metadata.append((body.string(), body.string_map()))
             elif op in (Op.HEADER, Op.FOOTER):
                 raise self._error(offset, f"a {_op_name(op)} record inside the data section")
             offset += 9 + length
@@ -410,8 +415,20 @@ class RecordFile:
                 out.unreadable_decisions += not ok
         out.messages = dict(sorted(counts.items()))
         out.chunks = self.chunks_read
+        out.lidar_setups = [_parse_values(values) for name, values in self.metadata if name == "lidar_setup"]
         out.truncated_at_offset, out.cut_reason = self.truncated_at_offset, self.cut_reason
         return out
+
+
+def _parse_values(values: dict[str, str]) -> dict[str, Any]:
+    """Metadata values as we write them (JSON text each); a value that is not JSON stays a string."""
+    out: dict[str, Any] = {}
+    for k, v in values.items():
+        try:
+            out[k] = json.loads(v)
+        except ValueError:
+            out[k] = v
+    return out
 
 
 _OP_NAMES = {v: k.title().replace("_", "") for k, v in vars(Op).items() if k.isupper()}

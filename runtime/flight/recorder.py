@@ -1,0 +1,204 @@
+"""`McapRecorder`: the flight record v2, a telemetry Sink (runtime/telemetry.py) writing MCAP (docs/record.md).
+
+Opened with the daemon's header, it writes our header as the MCAP Metadata record "lidarpilot" (every value
+JSON text: format "lidarpilot-flight-record", version 2, created_unix_s, lidarpilot_version, model, contract,
+config), registers the channels of runtime/flight/channels.py, and then turns each decision into its six
+messages and each event into a /events message. A lidar identified adds a "lidar_setup" Metadata record and
+an /events message.
+
+Messages are collected into chunks of about one second (runtime/flight/mcap_writer.py), each handed to the
+OS when written: a killed daemon loses at most the last chunk, and `lidarpilot record check` reads the rest.
+
+Failure semantics are FlightRecorder's (runtime/record.py): a write that fails (disk full, file size limit,
+any OSError) never raises into the control loop; the file is closed with what was written so far, `error`
+says what happened and later decisions count as dropped. `decisions_written` counts the decisions whose
+messages are in the file (a decision in the chunk being filled is not, until the chunk is written).
+
+`open_record(path, header)` is the daemon's factory: McapRecorder, or the JSON-lines FlightRecorder (v1)
+for a path ending in ".jsonl".
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import Any
+
+from runtime.contract import PolicyContract
+from runtime.flight.channels import (
+    CHANNELS,
+    MESSAGE_ENCODING,
+    SCHEMA_ENCODING,
+    T_DECISION,
+    encode_event,
+    encode_frame,
+    encode_lidar_setup,
+    log_time_ns,
+)
+from runtime.flight.mcap_writer import McapWriter
+from runtime.record import FORMAT, FlightRecorder
+from runtime.telemetry import Event, unix_offset_s
+
+__all__ = ["McapRecorder", "open_record", "RECORD_VERSION", "lidarpilot_version"]
+
+RECORD_VERSION = 2
+PROFILE = "lidarpilot"
+
+
+def lidarpilot_version() -> str:
+    try:
+        return importlib_metadata.version("lidarpilot")
+    except importlib_metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def _os_error_text(what: str, e: OSError) -> str:
+    return f"{what} not written: {e.strerror or e}" + (f" (errno {e.errno})" if e.errno else "")
+
+
+class McapRecorder:
+    """The MCAP flight record (see the module's docstring). Every method returns at once and never raises."""
+
+    def __init__(self, path: str | Path, header: dict[str, Any], *, chunk_interval_s: float = 1.0,
+                 chunk_size: int = 1 << 20):
+        self.path = str(path)
+        self.error: str | None = None
+        self.decisions = 0
+        """Decisions handed to the recorder (written or dropped)."""
+        self.decisions_written = 0
+        self.events = 0
+        self._decisions_added = 0
+        self._last_t_s: float | None = None
+        self._lock = threading.Lock()
+        self._offset_s = unix_offset_s()
+        self._contract = PolicyContract.from_metadata(header["contract"]) if "contract" in header else None
+        self._topic_ids: dict[str, int] = {}
+        self._w: McapWriter | None = None
+        version = lidarpilot_version()
+        head = {"format": FORMAT, "version": RECORD_VERSION, "created_unix_s": time.time(),
+                "lidarpilot_version": version, **header}
+        try:
+            self._w = McapWriter(self.path, profile=PROFILE, library=f"lidarpilot {version}",
+                                 chunk_size=chunk_size, chunk_interval_s=chunk_interval_s, auto_chunk=False)
+            schema_ids: dict[str, int] = {}
+            for ch in CHANNELS:
+                if ch.schema_name not in schema_ids:
+                    schema_ids[ch.schema_name] = self._w.register_schema(
+                        ch.schema_name, SCHEMA_ENCODING, json.dumps(ch.schema, separators=(",", ":")).encode())
+                self._topic_ids[ch.topic] = self._w.register_channel(ch.topic, MESSAGE_ENCODING,
+                                                                     schema_ids[ch.schema_name])
+            self._w.add_metadata("lidarpilot", {k: json.dumps(v, sort_keys=True, default=str)
+                                                for k, v in head.items()})
+        except OSError as e:
+            self._failed("header", e)
+
+    @property
+    def failed(self) -> bool:
+        return self.error is not None
+
+    @property
+    def decisions_dropped(self) -> int:
+        return self.decisions - self.decisions_written
+
+    def stats(self) -> dict[str, Any]:
+        """For the daemon's report: FlightRecorder's keys plus format, events, bytes, chunks."""
+        w = self._w
+        return {"path": self.path, "format": "mcap", "decisions_written": self.decisions_written,
+                "decisions_dropped": self.decisions_dropped, "events": self.events,
+                "bytes": self._bytes, "chunks": self._chunks if w is None else w.chunks_written, "error": self.error}
+
+    _bytes = 0
+    _chunks = 0
+
+    def _failed(self, what: str, e: OSError) -> None:
+        """Close the file after a write error, without raising; keep the first error."""
+        if self.error is None:
+            self.error = _os_error_text(what, e)
+        w, self._w = self._w, None
+        if w is not None:
+            self._bytes, self._chunks = w.bytes_written, w.chunks_written
+            try:
+                w.close()
+            except OSError:
+                return  # the descriptor is closed all the same
+
+    def _add(self, messages: list[tuple[str, bytes]], t_ns: int) -> None:
+        """Messages of one decision or event, then the chunk if it is due: a chunk holds whole decisions."""
+        w = self._w
+        for topic, data in messages:
+            w.add_message(self._topic_ids[topic], t_ns, t_ns, data)
+            if topic == T_DECISION:
+                self._decisions_added += 1
+        if w.chunk_due:
+            w.write_chunk()
+            self.decisions_written = self._decisions_added
+        self._bytes = w.bytes_written
+
+    # -- the Sink interface ---------------------------------------------------------------------------
+    def open(self, header: dict[str, Any]) -> None:
+        """Opened in __init__ (the header is its first metadata record)."""
+
+    def lidar_setup(self, setup: dict[str, Any]) -> None:
+        with self._lock:
+            if self._w is None:
+                return
+            try:
+                self._w.add_metadata("lidar_setup", encode_lidar_setup(setup))
+            except OSError as e:
+                self._failed("lidar setup", e)
+                return
+        text = ", ".join(f"{k} {setup[k]}" for k in ("model", "mode", "sample_rate_hz", "baudrate") if k in setup)
+        # at the time of the last decision or event: the daemon's clock (which may not be time.monotonic())
+        t_s = time.monotonic() if self._last_t_s is None else self._last_t_s
+        self.event(Event(t_s, "lidar_setup", "info", "lidar", f"lidar identified: {text}"))
+
+    def decision(self, frame: Any) -> None:
+        with self._lock:
+            self.decisions += 1
+            self._last_t_s = frame.t_s
+            if self._w is None or self._contract is None:
+                return
+            what = f"decision {frame.i}"
+            try:
+                self._add(encode_frame(frame, self._contract, self._offset_s), log_time_ns(frame.t_s, self._offset_s))
+            except OSError as e:
+                self._failed(what, e)
+            except Exception as e:  # a frame we cannot encode: say so, never raise into the loop
+                self.error = self.error or f"{what} not encoded: {type(e).__name__}: {e}"
+                self._failed(what, OSError(self.error))
+
+    def event(self, event: Event) -> None:
+        with self._lock:
+            self.events += 1
+            self._last_t_s = event.t_s
+            if self._w is None:
+                return
+            try:
+                self._add([encode_event(event, self._offset_s)], log_time_ns(event.t_s, self._offset_s))
+            except OSError as e:
+                self._failed(f"event {event.kind}", e)
+
+    def close(self) -> None:
+        """Write the last chunk, the summary and the footer, and close (never raises)."""
+        with self._lock:
+            w = self._w
+            if w is None:
+                return
+            try:
+                w.finish()
+            except OSError as e:
+                self._failed("the record's end", e)
+                return
+            self._bytes, self._chunks = w.bytes_written, w.chunks_written
+            self.decisions_written = self._decisions_added
+            self._w = None
+
+
+def open_record(path: str | Path, header: dict[str, Any]) -> McapRecorder | FlightRecorder:
+    """The daemon's flight record for `--record PATH`: JSON lines (v1) for a .jsonl path, MCAP (v2) otherwise."""
+    if str(path).lower().endswith(".jsonl"):
+        return FlightRecorder(path, header)
+    return McapRecorder(path, header)
