@@ -55,6 +55,8 @@ from runtime.atomic import write_json_atomic
 from runtime.body import body_from_settings
 from runtime.compat import base_differences, device_differences
 from runtime.config import DaemonConfig, LidarSettings
+from runtime.flight.recorder import McapRecorder
+from runtime.flight.recorder import open_record as open_flight_record
 from runtime.latency import LatencyHistogram
 from runtime.lidar.reader import LidarReader
 from runtime.observation import build_observation
@@ -218,8 +220,8 @@ class Daemon:
                 f"touch the body unseen)")
         self.reader: LidarReader | None = None
         self.base: BaseDriver | None = None
-        self.recorder: FlightRecorder | None = None
-        """The flight record (also one of `sinks`)."""
+        self.recorder: McapRecorder | FlightRecorder | None = None
+        """The flight record (also one of `sinks`): MCAP, or JSON lines for a .jsonl path (runtime/flight/)."""
         self.sinks: list[Sink] = list(sinks)
         """Where each decision's frame and each event go (runtime/telemetry.py): the record, the live view."""
         self._sink_log: SinkLogHandler | None = None
@@ -319,7 +321,7 @@ class Daemon:
             "config": cfg.to_dict(),
         }
         if cfg.record:
-            self.recorder = FlightRecorder(cfg.record, header)
+            self.recorder = open_flight_record(cfg.record, header)
             self.sinks.insert(0, self.recorder)
             self._check_record()
         self._open_sinks(header)
