@@ -50,6 +50,9 @@ def _timeit(fn, min_s=0.5) -> float:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="lidarpilot bench lidar", description=__doc__)
     ap.add_argument("--revolutions", type=int, default=160, help="revolutions for the statistics")
+    ap.add_argument("--profile", metavar="FILE.toml",
+                    help="the statistics of this calibrated lidar profile (lidarpilot calibrate) instead of the "
+                    "default model's, beside the recorded figures")
     ap.add_argument("--rays", type=int, default=360, help="rays per revolution for the caster benchmark")
     ap.add_argument("--batch", type=int, default=16, help="worlds in the batched caster call")
     ap.add_argument("--clean-revolutions", type=int, default=0, metavar="N",
@@ -74,11 +77,23 @@ def main(argv: list[str] | None = None) -> int:
 
     revs = []
     poses = [(-1.2, -1.2, 0.3), (1.0, -1.3, 2.0), (0.0, 1.2, -1.0), (-1.3, 0.1, 0.0)]
+    profile, options, label = None, None, "lidar model A1M8"
+    if args.profile:
+        from sim.lidar.calibrated import LidarProfileError, load_lidar_profile
+
+        try:
+            profile, options = load_lidar_profile(args.profile)
+        except LidarProfileError as e:
+            ap.exit(2, f"lidarpilot bench lidar: --profile {e}\n")
+        label = f"calibrated profile {args.profile} ({profile.name})"
     for seed, pose in enumerate(poses):
-        sim = Simulation(paper_world(), pose, seed=seed)
+        sim = Simulation(paper_world(), pose, seed=seed, lidar_model=profile.name if profile else "A1M8",
+                         lidar_options=options)
+        if profile is not None:
+            sim.lidar.profile = profile  # its beam geometry
         revs += [sim.next_revolution() for _ in range(max(args.revolutions // len(poses), 1))]
     stats = revolution_stats(revs)
-    print(f"lidar model A1M8, paper room, {len(revs)} revolutions, 4 devices: model vs recorded A1M8-R6")
+    print(f"{label}, paper room, {len(revs)} revolutions, 4 devices: model vs recorded A1M8-R6")
     for k, v in stats.items():
         rec = RECORDED.get(k)
         rec_s = f"{rec[0]:g} .. {rec[1]:g}" if rec else ""

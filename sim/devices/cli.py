@@ -75,9 +75,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--world", required=True, help="'paper', 'random:SEED' or a TOML world file")
     ap.add_argument("--pose", required=True, type=_pose, help="start pose X,Y,YAW (m, m, rad; world frame)")
-    ap.add_argument("--lidar-model", default="A1M8", metavar="NAME",
-                    help="lidar model, a device profile: A1M8, A2M8, A2M12, A3M1, C1M1, S2M1 (default A1M8); "
-                    "served at its baud rate with all its scan modes")
+    ap.add_argument("--lidar-model", default=None, metavar="NAME",
+                    help="lidar model, a device profile: A1M8, A2M8, A2M12, A3M1, C1M1, S2M1 (default A1M8, or "
+                    "--lidar-profile's base); served at its baud rate with all its scan modes")
+    ap.add_argument("--lidar-profile", metavar="FILE.toml",
+                    help="behave like a calibrated device: the lidar profile `lidarpilot calibrate` wrote "
+                    "(scan rate, jitter, dropouts, quality mix, beam geometry; docs/calibrate.md)")
     ap.add_argument("--lidar-mount-yaw", type=float, default=0.0, metavar="DEG",
                     help="the lidar's forward mark in the robot frame, CCW degrees (default 0)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the simulation and of the faults' bytes")
@@ -100,6 +103,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="base encoders over-count each frame's travel by a factor 1 + S*|N(0,1)| (default 0)")
     ap.add_argument("--gyro-drift", type=float, default=0.0, metavar="RAD_S",
                     help="base gyro heading drift, rad per second of emulated time (default 0)")
+    ap.add_argument("--live", metavar="[HOST:]PORT",
+                    help="serve the ground truth (the world as a foxglove.SceneUpdate, the true pose) over the "
+                    "Foxglove WebSocket protocol (docs/live.md); HOST defaults to 127.0.0.1")
+    ap.add_argument("--live-rate", type=_positive("--live-rate"), default=10.0, metavar="HZ",
+                    help="at most HZ messages per channel per second in the live view (default 10)")
     return ap
 
 
@@ -126,6 +134,19 @@ def emulate_command(argv: list[str]) -> int:
     from runtime.lidar.profiles import PROFILES
     from sim.world.world import WorldError, load_world
 
+    lidar_profile = lidar_options = None
+    if args.lidar_profile:
+        from sim.lidar.calibrated import LidarProfileError, load_lidar_profile
+
+        try:
+            lidar_profile, lidar_options = load_lidar_profile(args.lidar_profile)
+        except LidarProfileError as e:
+            return _fail(f"--lidar-profile {e}")
+        if args.lidar_model not in (None, lidar_profile.name):
+            return _fail(f"--lidar-model {args.lidar_model}: --lidar-profile {args.lidar_profile} is a "
+                         f"{lidar_profile.name} (drop one of them)")
+        args.lidar_model = lidar_profile.name
+    args.lidar_model = args.lidar_model or "A1M8"
     if args.lidar_model not in PROFILES:
         return _fail(f"--lidar-model {args.lidar_model!r}: unknown (known: {', '.join(PROFILES)})")
     try:
@@ -163,15 +184,30 @@ def emulate_command(argv: list[str]) -> int:
 
     try:
         sim = Simulation(world, (x, y, yaw), lidar_model=args.lidar_model,
-                         lidar_mount_yaw_deg=args.lidar_mount_yaw, seed=args.seed, robot_params=robot_params)
+                         lidar_mount_yaw_deg=args.lidar_mount_yaw, seed=args.seed, robot_params=robot_params,
+                         lidar_options=lidar_options)
     except ValueError as e:
         return _fail(f"--pose {x:g},{y:g},{yaw:g}: {e}")
+    if lidar_profile is not None:
+        sim.lidar.profile = lidar_profile  # the calibrated unit's beam geometry (the model reads it per sample)
     log = None
     if args.log:
         try:
             log = open(args.log, "w", encoding="utf-8")  # noqa: SIM115 (closed in finally)
         except OSError as e:
             return _fail(f"--log {args.log}: {e.strerror}")
+
+    truth = None
+    if args.live:  # listening before any pty exists: a port in use is bad input (exit 2)
+        from runtime.flight.live import LiveServerError
+        from sim.devices.live_truth import TruthView
+
+        try:
+            truth = TruthView(args.live, world, args.live_rate).start()
+        except (ValueError, LiveServerError) as e:
+            if log is not None:
+                log.close()
+            return _fail(str(e))
 
     from sim.devices.emulate import Emulation
     from sim.devices.rplidar_emulator import RPLidarEmulator
@@ -195,7 +231,8 @@ def emulate_command(argv: list[str]) -> int:
         elif base_cls is not None:
             base = base_cls(sim, link_path=base_link, faults=base_faults, seed=args.seed,
                               wheel_slip=args.wheel_slip, gyro_drift_rad_s=args.gyro_drift)
-        emu = Emulation(sim, lidar, base, speed=args.speed, chunk_s=args.step_ms / 1000.0, log=log)
+        emu = Emulation(sim, lidar, base, speed=args.speed, chunk_s=args.step_ms / 1000.0, log=log,
+                        on_step=None if truth is None else truth.step)
         for s in stop_signals:
             signal.signal(s, lambda *_: emu.stop())
         first = {"lidar": lidar.path} if base is None else {"lidar": lidar.path, "base": base.path}
@@ -213,6 +250,8 @@ def emulate_command(argv: list[str]) -> int:
                     dev.close()
         if log is not None:
             log.close()
+        if truth is not None:
+            truth.close()
         if tmpdir is not None:
             shutil.rmtree(tmpdir, ignore_errors=True)
     return 0

@@ -27,12 +27,13 @@ correlation within a revolution or between neighbouring ones).
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -136,13 +137,19 @@ class _Rev:
     grid: tuple[float, float] | None
 
 
-def _prepare(revs: Sequence[RevolutionLike]) -> list[_Rev]:
-    out = []
+def _prepare(revs: Iterable[RevolutionLike], limit: int | None = None) -> list[_Rev]:
+    """What the fits need of each revolution, compactly (float32 holds the wire's 1/64 deg and 1/4 mm exactly),
+    so a long record is read revolution by revolution; at most `limit` of them."""
+    out: list[_Rev] = []
     for r in revs:
-        d = np.asarray(r.distance_mm, float)
+        if limit is not None and len(out) >= limit:
+            break
+        d = np.asarray(r.distance_mm, np.float32)
+        if d.size == 0:
+            continue
         t = np.asarray(r.t_s, float)
-        out.append(_Rev(int(d.size), float(t[0]), float(t[-1]), d > 0, np.asarray(r.quality, int), d,
-                        np.asarray(r.angle_deg, float), encoder_grid(r)))
+        out.append(_Rev(int(d.size), float(t[0]), float(t[-1]), d > 0, np.asarray(r.quality, np.int16), d,
+                        np.asarray(r.angle_deg, np.float32), encoder_grid(r)))
     return out
 
 
@@ -267,19 +274,41 @@ def _point_estimates(revs: list[_Rev], nominal_sample_rate_hz: float) -> dict[st
     }
 
 
-def fit_revolutions(revs: Sequence[RevolutionLike], *, base: str = "A1M8", mode: str = "Standard",
-                    blocks: int = 10, source: str = "") -> Calibration:
+def _mode_by_sample_rate(profile, revs: list[_Rev]):
+    """The profile's scan mode whose sample rate is nearest the record's (samples over the time they span);
+    of modes with the same rate, the typical one or else the first."""
+    span = revs[-1].t0 - revs[0].t0 if len(revs) > 1 else 0.0
+    if not span > 0:
+        raise CalibrationError("the revolutions span no time: the scan mode cannot be told from the sample rate "
+                               "(give it)")
+    rate = sum(r.n for r in revs[:-1]) / span
+    best = min(abs(math.log(m.sample_rate_hz / rate)) for m in profile.scan_modes)
+    near = [m for m in profile.scan_modes if abs(math.log(m.sample_rate_hz / rate)) <= best + 1e-9]
+    return next((m for m in near if m.name == profile.typical_mode), near[0])
+
+
+def fit_revolutions(revs: Iterable[RevolutionLike], *, base: str = "A1M8", mode: str | None = "Standard",
+                    blocks: int = 10, source: str = "", limit: int | None = None) -> Calibration:
     """Fit every parameter on `revs` (complete revolutions in arrival order, one device, one scan mode).
 
     base/mode: the device profile and scan mode the record was made with (its header): the plausible sample
-    counts and the nominal sample rate come from them. CalibrationError for too few usable revolutions.
+    counts and the nominal sample rate come from them; mode None: the mode whose sample rate the record's is
+    nearest. In a capsule mode the quality is not carried (the decoder sets it), so the quality mix is not
+    fitted (nan). limit: fit the first `limit` revolutions only. CalibrationError for too few usable ones.
     """
+    return _fit_prepared(_prepare(revs, limit), base, mode, blocks, source)
+
+
+def _fit_prepared(prepared: list[_Rev], base: str, mode: str | None, blocks: int, source: str) -> Calibration:
     from runtime.lidar.profiles import get_profile
+    from runtime.lidar.protocol import TYPE_SCAN
 
     profile = get_profile(base)
-    scan_mode = profile.mode(mode)
+    if not prepared:
+        raise CalibrationError("no revolutions")
+    inferred = mode is None
+    scan_mode = _mode_by_sample_rate(profile, prepared) if inferred else profile.mode(mode)
     lo, hi = profile.plausible_samples(scan_mode)
-    prepared = _prepare([r for r in revs if len(r.distance_mm) > 0])
     usable = [r for r in prepared if lo <= r.n <= hi]
     rejected = len(prepared) - len(usable)
     if len(usable) < MIN_REVOLUTIONS:
@@ -298,7 +327,15 @@ def fit_revolutions(revs: Sequence[RevolutionLike], *, base: str = "A1M8", mode:
         vals = np.array([p[key] for p in parts], float)
         se = float(vals.std(ddof=1) / math.sqrt(k)) if np.all(np.isfinite(vals)) else math.nan
         values[key] = FitValue(est[key], se)
+    legacy = scan_mode.answer_type == TYPE_SCAN
+    if not legacy:
+        for key in ("zero_quality_share", "low_quality_share"):
+            values[key] = FitValue(math.nan, math.nan)
     cal = Calibration(base, scan_mode.name, len(usable), values, rejected, without_grid, k, nominal, source)
+    if inferred:
+        cal.notes.append(f"scan mode {scan_mode.name}: inferred from the sample rate")
+    if not legacy:
+        cal.notes.append(f"{scan_mode.name} sends capsules, which carry no quality: the quality mix is not fitted")
     if without_grid:
         cal.notes.append(f"{without_grid} revolutions had fewer than {MIN_ZEROS_FOR_GRID} zeros on their grid")
     if rejected:
@@ -345,25 +382,40 @@ def calibration_toml(cal: Calibration) -> str:
 
 
 # -- the command ----------------------------------------------------------------------------------
-def _record_revolutions(path: str) -> tuple[list[Any], str, str]:
-    """The revolutions of a flight record, with the device profile and scan mode of its header."""
-    from runtime.flight.mcap_reader import open_record
+def record_device(header: dict, lidar_setup: dict, contract_lidar_model: str) -> tuple[str, str | None]:
+    """(profile name, scan mode or None) of the lidar a flight record was made with: what the device said at
+    start-up (the record's "lidar_setup" metadata: model and mode), else the daemon's configured [lidar] model
+    and mode (its header's config), else the model the policy's contract names and no mode (fit_revolutions
+    then tells it from the sample rate)."""
+    cfg = header.get("config") if isinstance(header.get("config"), dict) else {}
+    lidar = cfg.get("lidar") if isinstance(cfg.get("lidar"), dict) else {}
+
+    def text(d: dict, key: str) -> str:
+        return d.get(key) if isinstance(d.get(key), str) else ""
+
+    model = text(lidar_setup, "model") or text(lidar, "model") or contract_lidar_model or "A1M8"
+    return model, text(lidar_setup, "mode") or text(lidar, "mode") or None
+
+
+def _lidar_setup(rec) -> dict:
+    """The first "lidar_setup" metadata record met while reading the record (values are JSON text)."""
+    for name, values in getattr(rec, "metadata", ()):
+        if name == "lidar_setup":
+            out = {}
+            for k, v in values.items():
+                try:
+                    out[k] = json.loads(v)
+                except ValueError:
+                    out[k] = v
+            return out
+    return {}
+
+
+def _record_revolutions(rec) -> Iterator[RevolutionLike]:
     from runtime.flight.samples import revolutions
 
-    rec = open_record(path)
-    header = rec.header
-    base, mode = _header_device(header)
-    return list(revolutions(rec)), base, mode
-
-
-def _header_device(header: dict) -> tuple[str, str]:
-    """(profile name, scan mode) from a flight record's header ("A1M8", "Standard" where it says nothing)."""
-    dev = header.get("device") or header.get("lidar") or {}
-    if isinstance(dev, str):
-        return dev, "Standard"
-    name = dev.get("profile") or dev.get("model") or dev.get("name") or "A1M8"
-    mode = dev.get("mode") or dev.get("scan_mode") or "Standard"
-    return str(name), str(mode)
+    for r in revolutions(rec):
+        yield r.revolution
 
 
 def calibrate_command(argv: list[str]) -> int:
@@ -374,25 +426,42 @@ def calibrate_command(argv: list[str]) -> int:
                                  "revolutions (no map needed) and write them as a lidar profile (docs/calibrate.md).")
     ap.add_argument("record", help="a flight record (lidarpilot run --record FILE.mcap)")
     ap.add_argument("--out", required=True, metavar="FILE.toml", help="the lidar profile to write")
+    ap.add_argument("--base", metavar="NAME", help="the device profile the record's lidar is (default: the record's "
+                    "configured lidar model, else its contract's)")
+    ap.add_argument("--mode", metavar="NAME", help="the scan mode it ran (default: the record's configured mode, "
+                    "else the mode whose sample rate the record's is nearest)")
     ap.add_argument("--blocks", type=int, default=10, help="blocks for the standard errors (default 10)")
+    ap.add_argument("--max-revolutions", type=int, default=20000, metavar="N",
+                    help="fit the first N revolutions (default 20000: about 40 minutes at 8 Hz, ~60 MB)")
     args = ap.parse_args(argv)
-    if args.blocks < 2:
-        ap.error("--blocks must be >= 2")
+    if args.blocks < 2 or args.max_revolutions < MIN_REVOLUTIONS:
+        ap.error(f"--blocks must be >= 2 and --max-revolutions >= {MIN_REVOLUTIONS}")
+    from runtime.flight.mcap_reader import open_record
+    from runtime.flight.samples import record_contract
+    from runtime.record import RecordError
+
     try:
-        revs, base, mode = _record_revolutions(args.record)
-    except Exception as e:  # the reader's errors are one line naming the file and offset
-        print(f"lidarpilot calibrate: {e}".splitlines()[0], file=sys.stderr)
-        return 2
-    try:
-        cal = fit_revolutions(revs, base=base, mode=mode, blocks=args.blocks, source=Path(args.record).name)
-    except (CalibrationError, ValueError) as e:
-        print(f"lidarpilot calibrate: record {args.record}: {e}", file=sys.stderr)
-        return 2
+        with open_record(args.record) as rec:
+            contract_model = record_contract(rec).lidar_model
+            prepared = _prepare(_record_revolutions(rec), args.max_revolutions)
+            base, mode = record_device(rec.header, _lidar_setup(rec), contract_model)
+            cal = _fit_prepared(prepared, args.base or base, args.mode or mode, args.blocks, Path(args.record).name)
+            cut = rec.cut_reason if getattr(rec, "truncated_at_offset", None) is not None else None
+    except RecordError as e:
+        return _fail(str(e))
+    except (CalibrationError, ValueError) as e:  # ValueError: an unknown --base or --mode
+        return _fail(f"record {args.record}: {e}")
+    if cut:
+        cal.notes.append(f"the record is cut ({cut}): fitted to its last complete decision")
     print(cal.table())
     try:
         Path(args.out).write_text(calibration_toml(cal), encoding="utf-8")
     except OSError as e:
-        print(f"lidarpilot calibrate: --out {args.out}: {e.strerror or e}", file=sys.stderr)
-        return 2
+        return _fail(f"--out {args.out}: {e.strerror or e}")
     print(f"wrote {args.out}")
     return 0
+
+
+def _fail(message: str) -> int:
+    print(f"lidarpilot calibrate: error: {message}", file=sys.stderr)
+    return 2

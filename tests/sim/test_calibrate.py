@@ -1,0 +1,180 @@
+"""`lidarpilot calibrate`: the fit recovers the lidar model's parameters from raw revolutions within the
+tolerances docs/calibrate.md states, and the profile file round-trips through its loader."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+
+from runtime.lidar.profiles import PROFILES
+from sim.body.simulation import Simulation
+from sim.lidar.calibrate import (
+    LIDAR_KEYS,
+    CalibrationError,
+    calibrate_command,
+    calibration_toml,
+    encoder_grid,
+    fit_revolutions,
+)
+from sim.lidar.calibrated import LidarProfileError, load_lidar_profile
+from sim.lidar.model import LidarOptions
+from sim.world.world import paper_world
+
+REVOLUTIONS = 800
+
+# docs/calibrate.md, "Tolerances": (absolute tolerance, relative tolerance) at 800 revolutions; a value passes
+# within the larger of the two. Each is at least 3 standard errors of the fit at that count.
+TOLERANCE = {
+    "scan_rate_hz": (0.01, 0.0),
+    "rate_jitter_rel": (0.0, 0.15),
+    "dropout_rate": (0.02, 0.0),
+    "dropout_run_samples": (0.0, 0.10),
+    "zero_quality_share": (0.01, 0.0),
+    "low_quality_share": (0.003, 0.0),
+    "beam_offset_mm": (0.05, 0.0),
+    "beam_angle_deg": (0.005, 0.0),
+}
+
+NONDEFAULT = dict(scan_rate_hz=6.5, rate_jitter_rel=0.005, dropout_rate=0.30, dropout_run_samples=8.0,
+                  zero_quality_share=0.5, low_quality_share=0.05, beam_offset_mm=30.0, beam_angle_deg=9.0)
+_A1 = PROFILES["A1M8"]
+DEFAULT = dict(scan_rate_hz=8.0, rate_jitter_rel=LidarOptions.rate_jitter_rel,
+               dropout_rate=LidarOptions.dropout_rate, dropout_run_samples=LidarOptions.dropout_run_samples,
+               zero_quality_share=LidarOptions.zero_quality_share, low_quality_share=LidarOptions.low_quality_share,
+               beam_offset_mm=_A1.beam_offset_m * 1000, beam_angle_deg=_A1.beam_angle_deg)
+
+
+def _revolutions(truth: dict, n: int = REVOLUTIONS, seed: int = 3):
+    """n revolutions of a device with `truth`'s parameters, the robot turning slowly in the paper room."""
+    opts = LidarOptions(**{k: v for k, v in truth.items() if not k.startswith("beam_")})
+    sim = Simulation(paper_world(), (-1.0, -0.8, 0.4), seed=seed, lidar_options=opts)
+    sim.lidar.profile = dataclasses.replace(_A1, beam_offset_m=truth["beam_offset_mm"] / 1000,
+                                            beam_angle_deg=truth["beam_angle_deg"])
+    sim.set_command(0.0, 0.3)
+    return [sim.next_revolution() for _ in range(n)]
+
+
+def _assert_within(cal, truth: dict) -> None:
+    bad = []
+    for key in LIDAR_KEYS:
+        fv, want = cal.values[key], truth[key]
+        absolute, relative = TOLERANCE[key]
+        tol = max(absolute, relative * abs(want))
+        if not abs(fv.value - want) <= tol:
+            bad.append(f"{key}: fitted {fv.value:.6g} +- {fv.se:.2g}, true {want:g}, tolerance {tol:g}")
+        # the stated tolerance is justified by the fit's own standard error at this count
+        if not (0.0 < fv.se <= tol / 3):
+            bad.append(f"{key}: standard error {fv.se:.3g} not within a third of the tolerance {tol:g}")
+    assert not bad, "\n".join(bad)
+
+
+@pytest.fixture(scope="module")
+def nondefault_revs():
+    return _revolutions(NONDEFAULT)
+
+
+def test_non_default_parameters_come_back_within_the_tolerances(nondefault_revs):
+    cal = fit_revolutions(nondefault_revs, base="A1M8", mode="Standard")
+    assert cal.revolutions == REVOLUTIONS and cal.rejected == 0 and cal.without_grid == 0
+    _assert_within(cal, NONDEFAULT)
+    assert cal.values["sample_rate_hz"].value == pytest.approx(2000.0, rel=1e-6)
+    assert cal.values["samples_per_revolution"].value == pytest.approx(2000.0 / 6.5, rel=0.002)
+
+
+def test_the_default_a1m8_parameters_are_recovered():
+    _assert_within(fit_revolutions(_revolutions(DEFAULT, seed=5)), DEFAULT)
+
+
+def test_a_revolution_cut_anywhere_has_the_same_grid(nondefault_revs):
+    """A decision window need not start at the start flag: the grid of a revolution's second half is the
+    grid of the whole one (the zeros' angles unwrapped through 360)."""
+    rev = nondefault_revs[10]
+    a0, step = encoder_grid(rev)
+    half = len(rev) // 2
+    cut = dataclasses.replace(rev, angle_deg=rev.angle_deg[half:], distance_mm=rev.distance_mm[half:],
+                              quality=rev.quality[half:], t_s=rev.t_s[half:])
+    b0, step2 = encoder_grid(cut)
+    assert step2 == pytest.approx(step, rel=1e-4)
+    assert (b0 - (a0 + half * step) + 180) % 360 - 180 == pytest.approx(0.0, abs=0.01)
+
+
+def test_the_profile_file_round_trips_through_the_loader(nondefault_revs, tmp_path):
+    cal = fit_revolutions(nondefault_revs, source="run.mcap")
+    path = tmp_path / "my-lidar.toml"
+    path.write_text(calibration_toml(cal), encoding="utf-8")
+    profile, options = load_lidar_profile(path)
+    v = {k: fv.value for k, fv in cal.values.items()}
+    assert profile.name == "A1M8"
+    assert profile.beam_offset_m * 1000 == pytest.approx(v["beam_offset_mm"], rel=1e-7)
+    assert profile.beam_angle_deg == pytest.approx(v["beam_angle_deg"], rel=1e-7)
+    assert profile.scan_rate_range_hz[0] <= options.scan_rate_hz <= profile.scan_rate_range_hz[1]
+    for key in ("scan_rate_hz", "rate_jitter_rel", "dropout_rate", "dropout_run_samples", "zero_quality_share",
+                "low_quality_share"):
+        assert getattr(options, key) == pytest.approx(v[key], rel=1e-7), key
+    text = path.read_text()
+    assert f"revolutions = {REVOLUTIONS}" in text and "[fit.se]" in text and 'source = "run.mcap"' in text
+
+
+def test_a_simulated_device_from_the_profile_behaves_like_it(nondefault_revs, tmp_path):
+    """Calibrate, load, simulate the profile, calibrate again: the second fit agrees with the first."""
+    first = fit_revolutions(nondefault_revs)
+    path = tmp_path / "p.toml"
+    path.write_text(calibration_toml(first), encoding="utf-8")
+    profile, options = load_lidar_profile(path)
+    sim = Simulation(paper_world(), (0.9, 0.3, 2.0), seed=11, lidar_options=options)
+    sim.lidar.profile = profile
+    second = fit_revolutions([sim.next_revolution() for _ in range(400)])
+    for key in LIDAR_KEYS:
+        a, b = first.values[key], second.values[key]
+        assert abs(a.value - b.value) <= 5 * math.hypot(a.se, b.se) + 1e-9, (key, a, b)
+
+
+def test_too_few_revolutions_is_a_clear_error(nondefault_revs):
+    with pytest.raises(CalibrationError, match="at least 20 are needed"):
+        fit_revolutions(nondefault_revs[:5])
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("[lidar\nbase = 1", "not valid TOML"),
+    ("[lidar]\nbase = \"A1M8\"\nscan_rate = 6.5\n", r"\[lidar\] scan_rate: unknown key"),
+    ("[lidar]\nbase = \"A1M8\"\ndropout_rate = 1.5\n", r"\[lidar\] dropout_rate = 1.5: outside \[0, 0.99\]"),
+    ("[lidar]\nbase = \"A1M8\"\nbeam_offset_mm = \"24\"\n", r"\[lidar\] beam_offset_mm: expected a number"),
+    ("[lidar]\nbase = \"A9\"\n", r"\[lidar\] base: unknown profile 'A9'"),
+    ("[lidar]\nscan_rate_hz = 7.0\n", r"\[lidar\] base: required"),
+    ("[lidar]\nbase = \"A1M8\"\nmode = \"Turbo\"\n", r"\[lidar\] mode: 'Turbo' is not a scan mode of A1M8"),
+    ("[fit]\nrevolutions = 3\n", r"\[lidar\]: missing"),
+    ("[lidar]\nbase = \"A1M8\"\n[extra]\n", r"\[extra\]: unknown table"),
+])
+def test_a_bad_profile_file_is_one_line_naming_the_file_and_key(tmp_path, text, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(LidarProfileError, match=message) as e:
+        load_lidar_profile(path)
+    assert str(e.value).startswith(str(path)) and "\n" not in str(e.value)
+
+
+def test_calibrate_of_a_file_that_is_not_a_record_exits_2_with_one_line(tmp_path, capsys):
+    bad = tmp_path / "notes.mcap"
+    bad.write_bytes(b"this is not an MCAP file at all\n" * 10)
+    out = tmp_path / "p.toml"
+    assert calibrate_command([str(bad), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("lidarpilot calibrate: ") and str(bad) in err and "\n" not in err
+    assert not out.exists()
+
+
+def test_emulate_with_a_bad_profile_exits_2_before_any_pty(tmp_path, capsys):
+    from sim.devices.cli import emulate_command
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[lidar]\nbase = \"A1M8\"\nrate_jitter_rel = -1\n", encoding="utf-8")
+    assert emulate_command(["--world", "paper", "--pose", "0,0,0", "--lidar-profile", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--lidar-profile" in err and "rate_jitter_rel" in err and "\n" not in err
+    good = tmp_path / "c1.toml"
+    good.write_text("[lidar]\nbase = \"C1M1\"\n", encoding="utf-8")
+    assert emulate_command(["--world", "paper", "--pose", "0,0,0", "--lidar-model", "A1M8",
+                            "--lidar-profile", str(good)]) == 2
+    assert "is a C1M1" in capsys.readouterr().err
