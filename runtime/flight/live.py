@@ -1,10 +1,11 @@
 """The live view: the Foxglove WebSocket protocol v1 (subprotocol `foxglove.websocket.v1`) served from one thread.
 
 `LiveServer` is a runtime.telemetry Sink. The control loop's `decision()` only checks the rate and, when some
-client is subscribed, appends the frame's reference to a short queue and wakes the server thread with one byte
-on a socket pair; the server thread encodes the frame into its channels' messages (JSON) and queues them to
-each subscribed client. What the loop pays: a clock read, a few comparisons, a deque append and one send(2)
-(`lidarpilot bench live` measures it beside encoding in the loop, and the daemon's p99 with a client reading).
+client is subscribed, appends the frame's reference to a short queue; the server thread, which looks at that
+queue every POLL_S while a client is subscribed, encodes the frame into its channels' messages (JSON) and
+queues them to each subscribed client. What the loop pays: a clock read, a few comparisons and a deque append
+(`lidarpilot bench live` measures it beside waking the server thread for each frame and beside encoding in the
+loop, and the daemon's p99 with a client reading).
 
 Bounds: at most `rate_hz` messages per channel per second (the frames beyond it are not even queued: counted
 in `frames_rate_limited`); at most MAX_CLIENTS clients; each client a send queue of at most `max_queue_bytes`:
@@ -55,6 +56,11 @@ PENDING_FRAMES = 16
 """Frames handed over by the loop and not yet encoded by the server thread; older ones give way (counted)."""
 PENDING_EVENTS = 256
 """Events waiting for their channel's rate; past this the oldest is dropped (counted)."""
+POLL_S = 0.02
+"""While a client is subscribed the server thread looks for handed-over frames this often, instead of being
+woken by each: a wake-up makes it take the GIL and encode at once, while the thread that handed the frame over
+waits for the GIL to come back (`lidarpilot bench live` measures both: benchmarks/results/2026-12-17-live.txt).
+The view is at most this much later; 0: woken by each frame."""
 _FRAME_KEY = "\0frame"
 """The rate gate's key for decision frames (all their channels go together)."""
 
@@ -131,6 +137,7 @@ class LiveServer:
     whose last message each new subscriber gets at once. encode_frame: (DecisionFrame, unix_offset_s) ->
     [(topic, JSON bytes)] (runtime/flight/channels.py), run on the server thread (or in the loop with
     encode_in_loop=True: the benchmark's comparison). encode_event: (Event, unix_offset_s) -> (topic, bytes).
+    poll_s: see POLL_S.
     clock: monotonic seconds, for the rate (tests pass a fake one). `start()` binds and starts the thread
     (LiveServerError when it cannot listen); the Sink methods never raise."""
 
@@ -141,7 +148,7 @@ class LiveServer:
                  encode_event: Callable[[Event, float], tuple[str, bytes]] | None = None,
                  name: str = "lidarpilot", clock: Callable[[], float] = time.monotonic,
                  max_queue_bytes: int = MAX_QUEUE_BYTES, max_clients: int = MAX_CLIENTS,
-                 encode_in_loop: bool = False, socket_sndbuf: int | None = None):
+                 encode_in_loop: bool = False, poll_s: float = POLL_S, socket_sndbuf: int | None = None):
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
         self.channels = list(channels)
@@ -157,6 +164,7 @@ class LiveServer:
         self._gate = _RateGate(self.rate_hz, clock)
         self.max_queue_bytes, self.max_clients = int(max_queue_bytes), int(max_clients)
         self.encode_in_loop = encode_in_loop
+        self.poll_s = float(poll_s)
         self._sndbuf = socket_sndbuf
         self._pending: collections.deque = collections.deque(maxlen=PENDING_FRAMES)
         self._events: collections.deque = collections.deque(maxlen=PENDING_EVENTS)
@@ -218,6 +226,11 @@ class LiveServer:
         return f"[{self.host}]" if ":" in self.host else self.host
 
     @property
+    def subscribed(self) -> frozenset[int]:
+        """The channel ids some client is subscribed to now."""
+        return frozenset(self._subscribed)
+
+    @property
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
@@ -261,7 +274,8 @@ class LiveServer:
                 self._pending.append(("encoded", self._encoded(frame), self._ns(frame.t_s)))
             else:
                 self._pending.append(("frame", frame, self._ns(frame.t_s)))
-            self._wake()
+            if not self.poll_s:
+                self._wake()
         except Exception as e:  # never into the loop
             self.counts["decision_errors"] += 1
             self.error = self.error or f"decision: {type(e).__name__}: {e}"
@@ -273,7 +287,8 @@ class LiveServer:
             if len(self._events) == self._events.maxlen:
                 self.counts["events_dropped"] += 1
             self._events.append(event)
-            self._wake()
+            if not self.poll_s:
+                self._wake()
         except Exception as e:
             self.counts["event_errors"] += 1
             self.error = self.error or f"event: {type(e).__name__}: {e}"
@@ -289,12 +304,14 @@ class LiveServer:
             return False
         data = payload() if callable(payload) else payload
         self._pending.append(("message", (topic, data), self._ns(self._clock() if t_s is None else t_s)))
-        self._wake()
+        if not self.poll_s:
+            self._wake()
         return True
 
     def stats(self) -> dict[str, Any]:
         c = self.counts
         return {"address": self.path, "rate_hz": self.rate_hz, "clients": len(self._clients),
+                "subscriptions": sum(len(cl.by_channel) for cl in list(self._clients)),
                 "clients_total": c["clients_total"], "clients_dropped": c["clients_dropped"],
                 "clients_refused": c["clients_refused"], "frames_offered": c["frames_offered"],
                 "frames_rate_limited": c["frames_rate_limited"], "frames_overtaken": c["frames_overtaken"],
@@ -320,6 +337,8 @@ class LiveServer:
         try:
             while not self._stopping:
                 timeout = 0.5
+                if self.poll_s and (self._subscribed or self._pending):
+                    timeout = self.poll_s
                 if self._events:
                     timeout = min(timeout, max(self._gate.wait_s("\0event"), 0.005))
                 if any(not c.open for c in self._clients):

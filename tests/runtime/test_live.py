@@ -170,7 +170,7 @@ def test_advertise_subscribe_messages_unsubscribe(server):
         dec, pts = channels["/policy/decision"]["id"], channels["/lidar/points"]["id"]
         client.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": dec},
                                                                      {"id": 9, "channelId": pts}]}))
-        wait_until(lambda: server._subscribed == {dec, pts}, 5.0, "the subscriptions seen")
+        wait_until(lambda: server.subscribed == {dec, pts}, 5.0, "the subscriptions seen")
         frame = make_frame(3)
         server.decision(frame)
         got = {}
@@ -188,7 +188,7 @@ def test_advertise_subscribe_messages_unsubscribe(server):
         np.testing.assert_array_equal(dist, frame.revolution.distance_mm)
         assert base64.b64decode(cloud["data"])  # packed points, not empty
         client.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [7, 9]}))
-        wait_until(lambda: not server._subscribed, 5.0, "the unsubscription seen")
+        wait_until(lambda: not server.subscribed, 5.0, "the unsubscription seen")
         server.decision(make_frame(4, 200.0))
         client.ping()  # the pong comes after anything sent before it: nothing was
         with pytest.raises(TimeoutError):
@@ -248,7 +248,7 @@ def test_rate_limit_holds_per_channel_by_count():
             ch = hello(client)
             ids = {ch[t]["id"]: t for t in ("/policy/decision", "/robot/pose")}
             client.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": k, "channelId": k} for k in ids]}))
-            wait_until(lambda: len(srv._subscribed) == 2, 5.0, "subscribed")
+            wait_until(lambda: len(srv.subscribed) == 2, 5.0, "subscribed")
             for i in range(100):  # 100 decisions over 1 s of the fake clock: 100 Hz against 10 Hz
                 clock.t = 1000.0 + i * 0.01
                 srv.decision(make_frame(i, clock.t))
@@ -281,11 +281,11 @@ def test_a_client_that_never_reads_is_dropped_while_decisions_go_on():
                         b"Sec-WebSocket-Protocol: foxglove.websocket.v1\r\n\r\n")
         sleeper.sendall(masked(ws.OP_TEXT, json.dumps({"op": "subscribe", "subscriptions": [
             {"id": i, "channelId": i + 1} for i in range(len(CHANNELS))]}).encode()))
-        wait_until(lambda: len(srv._subscribed) == len(CHANNELS), 5.0, "subscribed")
+        wait_until(lambda: len(srv.subscribed) == len(CHANNELS), 5.0, "subscribed")
         with connect(uri(srv), subprotocols=SUB, open_timeout=5) as reader:
             dec = hello(reader)["/policy/decision"]["id"]
             reader.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 0, "channelId": dec}]}))
-            wait_until(lambda: sum(len(c.by_channel) for c in srv._clients) == len(CHANNELS) + 1, 5.0, "both")
+            wait_until(lambda: srv.stats()["subscriptions"] == len(CHANNELS) + 1, 5.0, "both")
             handed = 0
             while srv.stats()["clients_dropped"] == 0:
                 assert handed < 2000, "the sleeping client was never dropped"
