@@ -54,11 +54,27 @@ def train_command(argv: list[str]) -> int:
                     help="save every evaluated network as OUT/evals/step-N.pt, for choosing one afterwards")
     _lidar_args(ap, "simulate this lidar profile (default: the preset's, A1M8); the contract records it",
                 "... in this scan mode (default: the preset's, Standard)")
+    ap.add_argument("--lidar-profile", metavar="FILE.toml",
+                    help="train on a calibrated device: the lidar profile `lidarpilot calibrate` wrote (its base "
+                    "is the lidar model simulated; docs/calibrate.md)")
     args = ap.parse_args(argv)
     if args.steps < 1:
         ap.error("--steps must be >= 1")
+    if args.lidar_profile:
+        from sim.lidar.calibrated import LidarProfileError, load_lidar_profile
+
+        try:
+            base = load_lidar_profile(args.lidar_profile)[0].name
+        except LidarProfileError as e:
+            print(f"lidarpilot train: --lidar-profile {e}", file=sys.stderr)
+            return 2
+        if args.lidar_model not in (None, base):
+            ap.error(f"--lidar-model {args.lidar_model}: --lidar-profile {args.lidar_profile} is a {base}")
+        args.lidar_model = base
     try:
         sets = dict(parse_override(s) for s in args.set)
+        if args.lidar_profile:
+            sets["lidar_profile"] = str(Path(args.lidar_profile).resolve())
         sets.update({k: v for k, v in (("lidar_model", args.lidar_model), ("lidar_mode", args.lidar_mode))
                      if v is not None})
         preset = get_preset(args.preset, **sets)

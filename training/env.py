@@ -25,6 +25,7 @@ or 'mix' (the paper room or a fresh arena, per episode). Training arenas are dra
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -58,6 +59,22 @@ EVAL_ARENA_SEED_BASE = 2**40
 """`evaluate` uses arenas random_world(EVAL_ARENA_SEED_BASE + episode seed): never a training arena."""
 TRAIN_EVAL_ARENA_SEED_BASE = 2**41
 """Greedy evaluation during training uses its own arenas (checkpoint selection never sees evaluate's)."""
+
+
+def _calibrated_lidar(preset: PaperPreset):
+    """(LidarProfile, LidarOptions) of the preset's calibrated lidar profile file, or (None, None) without one.
+
+    A preset without the `lidar_profile` field (presets of older runs) has none. ValueError (one line, naming
+    the file and key) for a file that cannot be used or whose base is not the preset's lidar_model."""
+    path = getattr(preset, "lidar_profile", "")
+    if not path:
+        return None, None
+    from sim.lidar.calibrated import load_lidar_profile
+
+    profile, options = load_lidar_profile(path)
+    if profile.name != preset.lidar_model:
+        raise ValueError(f"{path}: [lidar] base: {profile.name}, but the preset simulates a {preset.lidar_model}")
+    return profile, options
 
 
 def contract_from_preset(preset: PaperPreset) -> PolicyContract:
@@ -115,6 +132,9 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
         self.min_valid_returns = get_profile(self.preset.lidar_model).min_valid_returns_for(self.preset.lidar_mode)
         """The lidar_blind floor: the simulated device's in its mode (the daemon's default,
         lidar.min_valid_returns = 0)."""
+        self.lidar_profile, self.lidar_profile_options = _calibrated_lidar(self.preset)
+        """A calibrated device (the preset's `lidar_profile` file, docs/calibrate.md): its LidarProfile (the beam
+        geometry) and LidarOptions, the base the randomisation draws around; (None, None) for the default."""
         self.blind_stops = 0
         self._fixed_world: World | None = None
         if self.world_spec not in ("random", "mix"):
@@ -143,8 +163,9 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
     def _lidar_options(self) -> tuple[LidarOptions, float]:
         """Per-episode lidar options and action latency (s) from the preset's randomisation ranges."""
         p, rng = self.preset, self.np_random
+        base = self.lidar_profile_options or LidarOptions()
         if not self.domain_randomisation:
-            return LidarOptions(), 0.0
+            return base, 0.0
         kw: dict[str, Any] = {}
         lo, hi = p.dr_range_noise_scale
         if (lo, hi) != (1.0, 1.0):
@@ -157,9 +178,10 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
         lo, hi = p.dr_scan_rate_hz
         if hi > 0:
             kw["scan_rate_range_hz"] = (float(lo), float(hi))
+            kw["scan_rate_hz"] = None  # drawn from the range, also where a calibrated profile fixes it
         lo, hi = p.dr_action_latency_ms
         latency_s = float(rng.uniform(lo, hi)) * 1e-3 if hi > 0 else 0.0
-        return LidarOptions(**kw), latency_s
+        return dataclasses.replace(base, **kw), latency_s
 
     def _sample_goal(self, x: float, y: float) -> tuple[float, float]:
         assert self.world is not None
@@ -204,6 +226,8 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
             lidar_options=lidar_opts,
             robot_params=RobotParams.for_base(p.base),
         )
+        if self.lidar_profile is not None:
+            self.sim.lidar.profile = self.lidar_profile  # the calibrated unit's beam geometry
         self.steps = 0
         self.goals_reached = 0
         self.blind_stops = 0
