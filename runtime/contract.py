@@ -42,6 +42,9 @@ MAX_QUALITY = 255
 """RPLidar quality values fit a byte (6 bits in the legacy scan); a higher min_quality would refuse every sample."""
 MAX_ACTIONS = 4096
 """Longest action table a contract may carry (the paper's has 5)."""
+DECISION_WINDOWS = ("revolution", "fov")
+"""When a decision is taken (`PolicyContract.decision_window`): 'revolution' at the start flag (the whole
+revolution; every file without the key), 'fov' when the field of view's window closes (runtime/lidar/window.py)."""
 
 
 class ContractError(ValueError):
@@ -186,6 +189,10 @@ class PolicyContract:
     """That body's footprint radius (None: the kind's, runtime/body.py BODIES)."""
     base_wheel_track_m: float | None = None
     """That body's wheel track (None: the kind's)."""
+    decision_window: str = "revolution"
+    """When the policy decides (DECISION_WINDOWS): 'revolution', at the start flag, on the last whole
+    revolution (files without the key); 'fov', once the field of view's last angle has been swept, on the
+    samples of the 360 degrees ending there (runtime/lidar/window.py, docs/contract.md "Decision window")."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.observation, ObservationSpec):
@@ -201,6 +208,8 @@ class PolicyContract:
             raise ContractError(f"lidar_model must be a non-empty string, got {self.lidar_model!r}")
         self._lidar_facts()
         self._base_facts()
+        if not (isinstance(self.decision_window, str) and self.decision_window in DECISION_WINDOWS):
+            raise ContractError(f"decision_window must be one of {DECISION_WINDOWS}, got {self.decision_window!r}")
 
     def _base_facts(self) -> None:
         """Check base_kind and the body's figures; fill the missing ones in from the kind's body. A kind
@@ -257,6 +266,7 @@ class PolicyContract:
             "lidarpilot.goal_radius_m": repr(float(self.goal_radius_m)),
             "lidarpilot.lidar_mode": self.lidar_mode,
             "lidarpilot.base_kind": self.base_kind,
+            "lidarpilot.decision_window": self.decision_window,
         }
         for name in _LIDAR_FIGURES + _BASE_FIGURES:
             value = getattr(self, name)
@@ -273,7 +283,8 @@ class PolicyContract:
         Every value is type-checked (a string where a list of numbers belongs is refused, never iterated
         into characters); the documentation-only keys of the observation entry are ignored. A file without
         lidar_mode was trained in Standard mode; missing lidar figures come from the profile. A file without
-        base_kind was trained for the Kobuki; missing body figures come from the kind's body."""
+        base_kind was trained for the Kobuki; missing body figures come from the kind's body. A file without
+        decision_window decides once a revolution, at the start flag."""
         if not isinstance(md, dict):
             raise ContractError(f"model metadata must be an object, got {type(md).__name__}")
         required = [
@@ -299,6 +310,7 @@ class PolicyContract:
             goal_radius_m=_number_entry(md, "lidarpilot.goal_radius_m", default=0.2),
             lidar_mode=md.get("lidarpilot.lidar_mode", STANDARD),
             base_kind=md.get("lidarpilot.base_kind", KOBUKI.kind),
+            decision_window=md.get("lidarpilot.decision_window", "revolution"),
             **{name: _number_entry(md, f"lidarpilot.{name}") if f"lidarpilot.{name}" in md else None
                for name in _LIDAR_FIGURES + _BASE_FIGURES},
         )

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from runtime.body import BODIES
+from runtime.contract import DECISION_WINDOWS
 from runtime.lidar.profiles import PROFILES
 from training.baselines import BASELINES
 
@@ -114,6 +115,10 @@ class PaperPreset:
     """The base whose body is simulated (runtime/body.py: its radius, wheel track and limits) and recorded in
     the contract: 'kobuki' (the paper's TurtleBot 2) or 'arduino' (the ROSArduinoBridge reference robot), so a
     policy is trained for the robot it will drive (`--set base=arduino`)."""
+    decision_window: str = "revolution"
+    """When the env decides, recorded in the contract (runtime/contract.py DECISION_WINDOWS): 'revolution', at
+    the start flag (every model trained before); 'fov', when the field of view's last angle has been swept
+    (runtime/lidar/window.py), on data about half a revolution younger (`--set decision_window=fov`)."""
     start_clearance_m: float = 0.35
     """Starts are sampled at least this far from obstacles (robot radius ~0.18 m plus margin)."""
     goal_clearance_m: float = 0.3
@@ -188,6 +193,9 @@ class PaperPreset:
             raise ValueError(f"preset.tau must be in (0, 1], got {self.tau!r}")
         if not 0.0 <= self.gamma <= 1.0:
             raise ValueError(f"preset.gamma must be in [0, 1], got {self.gamma!r}")
+        if self.decision_window not in DECISION_WINDOWS:
+            raise ValueError(f"preset.decision_window must be one of {', '.join(DECISION_WINDOWS)}, "
+                             f"got {self.decision_window!r}")
         if self.base not in BODIES:
             raise ValueError(f"preset.base must be one of {', '.join(BODIES)}, got {self.base!r}")
         if self.lidar_model not in PROFILES:

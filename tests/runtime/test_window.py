@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from runtime.contract import ObservationSpec
+from runtime.contract import ContractError, ObservationSpec, PolicyContract
 from runtime.lidar.profiles import get_profile
 from runtime.lidar.window import (
     GRID_SLACK_DEG,
@@ -223,3 +223,21 @@ def test_bad_windows_are_refused_by_name(kw, match):
 def test_non_finite_mount_is_refused():
     with pytest.raises(ValueError, match="mount_yaw_deg"):
         FovWindow.for_spec(SPEC, math.inf)
+
+
+# -- the contract records the window -------------------------------------------------------------------------
+def test_contract_records_the_decision_window_and_files_without_it_decide_per_revolution():
+    fov = PolicyContract(decision_window="fov")
+    md = fov.to_metadata()
+    assert md["lidarpilot.decision_window"] == "fov"
+    assert PolicyContract.from_metadata(md) == fov
+    old = dict(PolicyContract().to_metadata())
+    assert old.pop("lidarpilot.decision_window") == "revolution"
+    assert PolicyContract.from_metadata(old).decision_window == "revolution"  # every file written before
+
+
+@pytest.mark.parametrize("value", ["start_flag", "", 3, None])
+def test_a_bad_decision_window_is_one_error_naming_the_key(value):
+    md = {**PolicyContract().to_metadata(), "lidarpilot.decision_window": value}
+    with pytest.raises(ContractError, match=r"^decision_window must be one of \('revolution', 'fov'\), got "):
+        PolicyContract.from_metadata(md)
