@@ -3,7 +3,10 @@
 Timing is the robot's: the action chosen on revolution k drives the base while revolution k+1 is
 measured (optionally after an action latency), and the observation is built from revolution k+1 by
 `runtime.observation.build_observation`, the very function the robot daemon calls, with the pose at the
-revolution's completion and the goal.
+revolution's completion and the goal. A "revolution" is the contract's `decision_window`: 'revolution' ends
+at the start flag (`Simulation.next_revolution`); 'fov' ends when the field of view's last angle has been
+swept (`Simulation.next_window`, the robot reader's rule in runtime/lidar/window.py), the 360 degrees of
+samples before that, so the network reads data about half a revolution old instead of most of one.
 
 Task (paper eq. 7, docs/paper.md): +reward_goal when the robot comes within goal_radius_m of the goal
 (the goal then respawns and the episode goes on), reward_collision on a collision (terminated),
@@ -36,6 +39,7 @@ from gymnasium import spaces
 from runtime.contract import ActionTable, ObservationSpec, PolicyContract
 from runtime.lidar.profiles import get_profile
 from runtime.lidar.revolution import Revolution
+from runtime.lidar.window import FovWindow
 from runtime.observation import build_observation, goal_features, observation_bounds
 from runtime.stops import is_blind
 from sim.body.robot import RobotParams
@@ -91,6 +95,7 @@ def contract_from_preset(preset: PaperPreset) -> PolicyContract:
         lidar_mode=preset.lidar_mode,
         goal_radius_m=preset.goal_radius_m,
         base_kind=preset.base,
+        decision_window=preset.decision_window,
     )
 
 
@@ -241,21 +246,27 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
     # -- stepping ---------------------------------------------------------------------------------
     def _observe(self) -> np.ndarray:
         assert self.sim is not None
-        rev = self.sim.next_revolution()
+        window = self.decision_window()
+        rev = self.sim.next_revolution() if window is None else self.sim.next_window(window)
         self.last_revolution = rev
         return build_observation(rev.angle_deg, rev.distance_mm, rev.quality, self.sim.pose, self.goal,
                                  self.spec_obs)
+
+    def decision_window(self) -> FovWindow | None:
+        """The window the contract decides on (runtime/lidar/window.py; None: the revolution, at the start
+        flag), for the simulated device: its beam geometry sets the close margin, as the robot's reader
+        takes its device's. The mount is the contract's (what the robot is configured with)."""
+        if self.contract.decision_window != "fov":
+            return None
+        assert self.sim is not None
+        return FovWindow.for_spec(self.spec_obs, profile=self.sim.lidar.profile)
 
     def _apply(self, v: float, w: float) -> None:
         """Command (v, w) (after the episode's action latency, the previous command still in force)."""
         assert self.sim is not None
         if self._latency_s > 0:
-            # The samples of the latency window belong to the revolution being measured.
-            # (Simulation keeps a partial revolution in _rev_buf; see docs/training.md.)
-            block = self.sim.advance(self._latency_s)
-            if len(block) and bool(block.new_scan.any()):
-                raise RuntimeError("action latency must be shorter than one lidar revolution")
-            self.sim._rev_buf.append(block)
+            # The samples of the latency window belong to the revolution (or decision window) being measured.
+            self.sim.advance_held(self._latency_s)
         k = 1.0 - self._slip
         self.sim.set_command(v * k, w * k)
 

@@ -248,6 +248,11 @@ class WindowCloser:
         self.closes = 0
         """Windows closed so far."""
 
+    @property
+    def armed(self) -> bool:
+        """The window of the revolution in progress has not closed yet."""
+        return self._armed
+
     def reset(self) -> None:
         """Forget the stream (a restart): the next sample crosses nothing; armed."""
         self._prev = None

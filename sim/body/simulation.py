@@ -14,6 +14,7 @@ import numpy as np
 
 from runtime.lidar.profiles import get_profile
 from runtime.lidar.revolution import Revolution
+from runtime.lidar.window import REARM_DEG, FovWindow, WindowCloser
 from sim.body.robot import RobotBody, RobotParams
 from sim.lidar.model import LidarModel, LidarOptions, LidarSamples
 from sim.world.world import World
@@ -60,6 +61,12 @@ class Simulation:
         self._hist_pose = [self.pose]
         self._rev_buf: list[LidarSamples] = []
         self._rev_started = False
+        self._closer: WindowCloser | None = None
+        """The decision window's state once `next_window` is used (None: revolutions, `next_revolution`)."""
+        self.window_overshoots = 0
+        """Windows whose close fell inside an advance that went past it (the pose then later than the
+        decision's); `next_window` steps to it sample by sample, so this stays 0."""
+        self._enc_tail = np.empty(0)
 
     # -- state --------------------------------------------------------------------------------------
     @property
@@ -146,6 +153,89 @@ class Simulation:
                     t_s=rev.t_s,
                     t_complete_s=float(block.t_s[k]),
                 )
+
+    def next_window(self, window: FovWindow) -> Revolution:
+        """Advance until the decision window closes (runtime/lidar/window.py, the robot reader's rule) and
+        return its samples: the last 360 degrees of encoder travel ending at the close, the field of view's
+        part from the previous revolution included; t_complete_s is the closing sample's arrival (the
+        decision's time, and the pose then is `pose`). A full window is `next_revolution`.
+
+        The first, partial window is dropped, as for revolutions. The command in force keeps driving the
+        robot meanwhile; the simulator stops exactly at the closing sample: it advances in blocks that end
+        short of the close threshold, then one sample at a time. One Simulation takes revolutions or one
+        window's closes, not both."""
+        if window.full:
+            return self.next_revolution()
+        if self._closer is None:
+            if self._rev_started:
+                raise RuntimeError("next_window on a Simulation already measuring revolutions")
+            self._closer = WindowCloser(window)
+        elif self._closer.window != window:
+            raise RuntimeError(f"next_window: this Simulation measures {self._closer.window}, not {window}")
+        if not self.lidar_motor_on:
+            raise RuntimeError("next_window: the lidar motor is off, no window can close")
+        closer = self._closer
+        while True:
+            block = self._advance_noting(self._time_to_window_s(window))
+            while len(block):
+                k = closer.first_close(block.angle_deg, block.distance_mm, block.new_scan)
+                if k < 0:
+                    self._rev_buf.append(block)
+                    break
+                index = np.arange(len(block))
+                head, tail = block.select(index < k), block.select(index >= k)
+                self._rev_buf.append(head)
+                rev = LidarSamples.concat(self._rev_buf)
+                self._rev_buf = [tail]  # the closing sample begins the next window
+                complete, self._rev_started = self._rev_started, True
+                block = tail.select(np.arange(len(tail)) >= 1)
+                if complete:
+                    if len(block):  # past the close (never, stepping sample by sample): fed on, kept
+                        self.window_overshoots += 1
+                        if closer.first_close(block.angle_deg, block.distance_mm, block.new_scan) >= 0:
+                            raise RuntimeError("next_window: an advance spanned a whole window")
+                    return Revolution(angle_deg=rev.angle_deg, distance_mm=rev.distance_mm, quality=rev.quality,
+                                      t_s=rev.t_s, t_complete_s=float(tail.t_s[0]))
+                self._rev_buf = [tail.select(np.arange(len(tail)) < 1)]  # the first, partial window: dropped
+
+    def advance_held(self, dt_s: float) -> None:
+        """Advance by dt_s, its samples kept for the revolution or window being measured (the env's action
+        latency: the decision's command takes effect dt_s after the decision). RuntimeError when that
+        measurement would complete within dt_s (a latency of a revolution or more)."""
+        block = self._advance_noting(dt_s) if self._closer is not None else self.advance(dt_s)
+        if len(block):
+            if self._closer is None and bool(block.new_scan.any()):
+                raise RuntimeError("action latency must be shorter than one lidar revolution")
+            if self._closer is not None and \
+                    self._closer.first_close(block.angle_deg, block.distance_mm, block.new_scan) >= 0:
+                raise RuntimeError("action latency must be shorter than one decision window (a revolution)")
+        self._rev_buf.append(block)
+
+    def _advance_noting(self, dt_s: float) -> LidarSamples:
+        """`advance`, keeping the last two encoder angles (the step `_time_to_window_s` extrapolates)."""
+        block = self.advance(dt_s)
+        if block.encoder_deg is not None and len(block):
+            self._enc_tail = np.concatenate([self._enc_tail, block.encoder_deg])[-2:]
+        return block
+
+    def _time_to_window_s(self, window: FovWindow) -> float:
+        """How far to advance next: to the last sample the encoder (extrapolated at its last step) takes
+        before the close threshold, with a margin for the scan rate's jitter; at least one sample."""
+        one = max(self.lidar.next_sample_time_s - self.t_s, 0.0)
+        enc = self._enc_tail
+        if enc.shape[0] < 2:
+            return one
+        step = float(np.mod(enc[-1] - enc[-2], 360.0))
+        if not 0.0 < step < 30.0:
+            return one
+        to_go = float(np.mod(window.close_at_deg - enc[-1], 360.0))
+        if self._closer is not None and self._closer.armed and to_go > 360.0 - REARM_DEG:
+            return one  # the encoder just past the threshold, the window not closed yet (a lagging sample)
+        # In the simulator a swept angle leads its encoder angle by the 1/64-degree quantisation at most, and
+        # the step changes only at the start flag, by the revolution's rate jitter (6 sigma to spare).
+        spare = 0.5 + 6.0 * self.lidar.options.rate_jitter_rel * to_go
+        n = int((to_go - spare) / step)
+        return one + max(n - 1, 0) * self.lidar.sample_period_s
 
     def distance_to(self, xy: Sequence[float]) -> float:
         x, y, _ = self.pose
