@@ -203,7 +203,7 @@ def emulate_command(argv: list[str]) -> int:
         from sim.devices.live_truth import TruthView
 
         try:
-            truth = TruthView(args.live, world, args.live_rate).start()
+            truth = TruthView(args.live, world, args.pose, args.live_rate).start()
         except (ValueError, LiveServerError) as e:
             if log is not None:
                 log.close()

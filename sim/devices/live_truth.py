@@ -6,10 +6,13 @@ Served by the runtime's own live view (runtime/flight/live.py LiveServer), on th
                                         cylinder (latched: a client that subscribes later gets it at once)
   /sim/pose    foxglove.PoseInFrame     the robot's true pose in `world`
   /tf          foxglove.FrameTransform  world -> sim_base_link (the true pose)
+  /tf_static   foxglove.FrameTransform  world -> odom: the start pose, where a daemon started against this
+                                        emulator before the robot moved fixes its odometry frame (latched)
 
 World frame as sim/world/world.py: origin at the room's centre, x east, y north, yaw counter-clockwise. The
 pose and the transform go out at most `rate_hz` times a second each, stamped with this machine's Unix time,
-like the daemon's messages, so both can be watched on one timeline (docs/live.md).
+like the daemon's messages, so both can be watched on one timeline, and the daemon's odometry (frame odom)
+drawn in the world beside the truth (docs/live.md).
 """
 
 from __future__ import annotations
@@ -25,8 +28,8 @@ from runtime.flight.schemas import SCHEMAS
 
 __all__ = ["TruthView", "TRUTH_CHANNELS", "scene_update", "FRAME_WORLD", "FRAME_SIM_BASE"]
 
-FRAME_WORLD, FRAME_SIM_BASE = "world", "sim_base_link"
-T_SCENE, T_POSE, T_TF = "/sim/scene", "/sim/pose", "/tf"
+FRAME_WORLD, FRAME_SIM_BASE, FRAME_ODOM = "world", "sim_base_link", "odom"
+T_SCENE, T_POSE, T_TF, T_TF_STATIC = "/sim/scene", "/sim/pose", "/tf", "/tf_static"
 WALL_THICKNESS_M = 0.05
 OBSTACLE_HEIGHT_M = 0.5
 """Drawn height of walls, boxes and cylinders (the simulator is 2-D)."""
@@ -72,6 +75,7 @@ TRUTH_CHANNELS = (
     Channel(T_SCENE, "foxglove.SceneUpdate", SCENE_UPDATE),
     Channel(T_POSE, "foxglove.PoseInFrame", SCHEMAS["foxglove.PoseInFrame"]),
     Channel(T_TF, "foxglove.FrameTransform", SCHEMAS["foxglove.FrameTransform"]),
+    Channel(T_TF_STATIC, "foxglove.FrameTransform", SCHEMAS["foxglove.FrameTransform"]),
 )
 
 
@@ -111,15 +115,22 @@ class TruthView:
     """The emulator's live view: `start()` listens (runtime.flight.live.LiveServerError when it cannot) and
     publishes the scene; `step(sim)` after each emulation step publishes the true pose within the rate."""
 
-    def __init__(self, address: str, world, rate_hz: float = 10.0, **options: Any):
+    def __init__(self, address: str, world, start_pose: tuple[float, float, float], rate_hz: float = 10.0,
+                 **options: Any):
         host, port = parse_address(address, what="--live")
-        self.world = world
-        self.server = LiveServer(TRUTH_CHANNELS, host=host, port=port, rate_hz=rate_hz, latched=(T_SCENE,),
-                                 name="lidarpilot emulate", **options)
+        self.world, self.start_pose = world, tuple(float(v) for v in start_pose)
+        self.server = LiveServer(TRUTH_CHANNELS, host=host, port=port, rate_hz=rate_hz,
+                                 latched=(T_SCENE, T_TF_STATIC), name="lidarpilot emulate", **options)
 
     def start(self) -> TruthView:
         self.server.start()
-        self.server.publish(T_SCENE, lambda: _dumps(scene_update(self.world, time.time_ns())))
+        now_ns = time.time_ns()
+        self.server.publish(T_SCENE, lambda: _dumps(scene_update(self.world, now_ns)))
+        x, y, yaw = self.start_pose
+        odom = _pose(x, y, 0.0, yaw)
+        self.server.publish(T_TF_STATIC, lambda: _dumps({
+            "timestamp": _stamp(now_ns), "parent_frame_id": FRAME_WORLD, "child_frame_id": FRAME_ODOM,
+            "translation": odom["position"], "rotation": odom["orientation"]}))
         return self
 
     def step(self, sim) -> None:

@@ -402,14 +402,15 @@ def test_emulate_live_serves_the_world_and_the_true_pose(tmp_path):
             ch = hello(client, name="lidarpilot emulate")
             assert {t: c["schemaName"] for t, c in ch.items()} == {
                 "/sim/scene": "foxglove.SceneUpdate", "/sim/pose": "foxglove.PoseInFrame",
-                "/tf": "foxglove.FrameTransform"}
+                "/tf": "foxglove.FrameTransform", "/tf_static": "foxglove.FrameTransform"}
             client.send(json.dumps({"op": "subscribe", "subscriptions": [
                 {"id": 10, "channelId": ch["/sim/scene"]["id"]}, {"id": 11, "channelId": ch["/sim/pose"]["id"]},
-                {"id": 12, "channelId": ch["/tf"]["id"]}]}))
-            got: dict[int, list[dict]] = {10: [], 11: [], 12: []}
-            while not (got[10] and len(got[11]) >= 3 and got[12]):
+                {"id": 12, "channelId": ch["/tf"]["id"]}, {"id": 13, "channelId": ch["/tf_static"]["id"]}]}))
+            got: dict[int, list[dict]] = {10: [], 11: [], 12: [], 13: []}
+            topic_of = {10: "/sim/scene", 11: "/sim/pose", 12: "/tf", 13: "/tf_static"}
+            while not (got[10] and len(got[11]) >= 3 and got[12] and got[13]):
                 sid, _ts, msg = data_message(client.recv(timeout=10))
-                check_schema(msg, schema_of[{10: "/sim/scene", 11: "/sim/pose", 12: "/tf"}[sid]])
+                check_schema(msg, schema_of[topic_of[sid]])
                 got[sid].append(msg)
         (entity,) = got[10][0]["entities"]
         world = paper_world()
@@ -421,6 +422,9 @@ def test_emulate_live_serves_the_world_and_the_true_pose(tmp_path):
         assert abs(pose["pose"]["position"]["x"] + 1.4) < 1e-6 and abs(pose["pose"]["position"]["y"]) < 1e-6
         tf = got[12][-1]
         assert (tf["parent_frame_id"], tf["child_frame_id"]) == ("world", "sim_base_link")
+        (odom,) = got[13]  # latched: once, to the subscriber that came after it
+        assert (odom["parent_frame_id"], odom["child_frame_id"]) == ("world", "odom")
+        assert odom["translation"] == {"x": -1.4, "y": 0.0, "z": 0.0}
     finally:
         terminate(emu)
     assert emu.returncode == 0, emu.stderr.read()
