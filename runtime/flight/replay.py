@@ -70,6 +70,8 @@ class McapReplayResult(ReplayResult):
     """The model's observation spec is the recorded one (with rebin: observations must be bit-identical)."""
     observations_differing: int = 0
     """With rebin and the same spec: decisions whose rebuilt observation is not bit-identical to the recorded."""
+    compared_q: bool = True
+    """Q-values compared (within the tolerances): the same observation spec and action table, else only the choice."""
     agreeing: int = 0
     """Decisions whose action (or, across action tables, command) equals the recorded one."""
     contract_differences: list[str] = field(default_factory=list)
@@ -86,31 +88,35 @@ class McapReplayResult(ReplayResult):
         if self.rebin:
             out.update(same_observation=self.same_observation, contract_differences=self.contract_differences,
                        observations_differing=self.observations_differing if self.same_observation else None)
-            if not self.same_observation:  # Q-values of another contract's model are not compared
+            if not self.compared_q:  # Q-values of another contract's model are not compared
                 out["max_abs_q_diff"] = None
         return out
 
     def summary(self) -> str:
         if not self.rebin:
             return super().summary()
-        if self.same_observation:
-            return (f"{self.decisions} decisions re-binned from the raw samples with the recorded contract: "
-                    f"{self.decisions - self.observations_differing} observations bit-identical to the recorded, "
-                    f"{self.n_differing} decisions differ (max |dq| {self.max_abs_q_diff:.3g})")
         share = "n/a" if self.agreement is None else f"{100 * self.agreement:.1f}%"
+        agreement = f"agreement with the recorded actions {share} ({self.agreeing} of {self.decisions})"
+        if self.same_observation:
+            text = (f"{self.decisions} decisions re-binned from the raw samples with the recorded observation spec: "
+                    f"{self.decisions - self.observations_differing} observations bit-identical to the recorded, ")
+            if self.compared_q:
+                return text + f"{self.n_differing} decisions differ (max |dq| {self.max_abs_q_diff:.3g})"
+            return text + f"{agreement} ({'; '.join(self.contract_differences)}), {self.n_differing} differ"
         return (f"{self.decisions} decisions re-binned from the raw samples with the model's contract "
-                f"({'; '.join(self.contract_differences)}): agreement with the recorded actions {share} "
-                f"({self.agreeing} of {self.decisions}), {self.n_differing} differ")
+                f"({'; '.join(self.contract_differences)}): {agreement}, {self.n_differing} differ")
 
 
 def contract_differences(recorded: PolicyContract, model: PolicyContract) -> list[str]:
-    """What differs between the recorded contract's observation spec and action table and the model's, one
-    'name recorded -> model' item each."""
+    """What differs between the recorded contract's observation spec, decision window and action table and the
+    model's, one 'name recorded -> model' item each."""
     out = []
     for name in ObservationSpec.__dataclass_fields__:
         a, b = getattr(recorded.observation, name), getattr(model.observation, name)
         if a != b:
             out.append(f"{name} {a!r} -> {b!r}")
+    if recorded.decision_window != model.decision_window:  # the record's revolutions were cut by its own rule
+        out.append(f"decision_window {recorded.decision_window!r} -> {model.decision_window!r}")
     if recorded.actions != model.actions:
         out.append(f"actions {recorded.actions.n} -> {model.actions.n} "
                    f"({'other commands' if recorded.actions.n == model.actions.n else 'another table'})")
@@ -146,6 +152,7 @@ def replay_mcap(record_path: str | Path, policy, *, rebin: bool = False, atol: f
                 f"({'; '.join(out.contract_differences)}): its inputs would mean something else (--rebin builds "
                 "them again from the raw samples with the model's contract)")
         same_actions = recorded.actions == model.actions
+        out.compared_q = out.same_observation and same_actions
         steps = revolutions(f) if rebin else decisions(f)
         for step in steps:
             out.decisions += 1
@@ -162,7 +169,7 @@ def replay_mcap(record_path: str | Path, policy, *, rebin: bool = False, atol: f
                 action, q = policy.act(obs)
             except NonFiniteOutput:
                 action, q = None, None
-            diff = _judge(step, action, q, out, compare_q=out.same_observation and same_actions,
+            diff = _judge(step, action, q, out, compare_q=out.compared_q,
                           same_actions=same_actions, model=model, recorded=recorded, atol=atol, rtol=rtol)
             if obs_note is not None:
                 diff = diff or {"i": step.i, "recorded_action": step.action, "replayed_action": action}
