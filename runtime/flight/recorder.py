@@ -20,7 +20,9 @@ for a path ending in ".jsonl".
 
 from __future__ import annotations
 
+import contextlib
 import json
+import queue
 import threading
 import time
 from importlib import metadata as importlib_metadata
@@ -60,26 +62,48 @@ def _os_error_text(what: str, e: OSError) -> str:
 
 
 class McapRecorder:
-    """The MCAP flight record (see the module's docstring). Every method returns at once and never raises."""
+    """The MCAP flight record (see the module's docstring). Every Sink method returns at once and never raises:
+    the caller's thread only encodes (~0.5 ms a decision) and queues; the file is written by the recorder's
+    own thread ("flight-record"), so a disk that stalls never stalls the decision. A queue that is full (the
+    disk has not taken a write for QUEUE_ITEMS items, ~8 s at A1 rate) drops the decision (counted in
+    `decisions_dropped`, `queue_dropped`) rather than wait."""
+
+    QUEUE_ITEMS = 64
+    """Decisions and events waiting for the writer thread at most (~2.5 MB of A1 decisions)."""
+    CLOSE_TIMEOUT_S = 10.0
+    """close() waits this long for the writer thread to finish the file."""
 
     def __init__(self, path: str | Path, header: dict[str, Any], *, chunk_interval_s: float = 1.0,
                  chunk_size: int = 1 << 20):
         self.path = str(path)
         self.error: str | None = None
         self.decisions = 0
-        """Decisions handed to the recorder (written or dropped)."""
+        """Decisions handed to the recorder (written, waiting or dropped)."""
         self.decisions_written = 0
+        """Decisions whose messages are in the file (in a chunk written to it)."""
         self.events = 0
+        self.queue_dropped = 0
+        """Decisions and events dropped because the writer thread was behind (a stalled disk)."""
+        self.chunk_interval_s = chunk_interval_s
+        self._bytes = 0
+        self._chunks = 0
         self._decisions_added = 0
         self._last_t_s: float | None = None
-        self._lock = threading.Lock()
+        self._count_lock = threading.Lock()  # decisions/events are counted from any thread (the log handler's)
+        self._q: queue.Queue = queue.Queue(self.QUEUE_ITEMS)
         self._offset_s = unix_offset_s()
-        self._contract = PolicyContract.from_metadata(header["contract"]) if "contract" in header else None
         self._topic_ids: dict[str, int] = {}
         self._w: McapWriter | None = None
+        self._closed = False
+        self._thread: threading.Thread | None = None
         version = lidarpilot_version()
         head = {"format": FORMAT, "version": RECORD_VERSION, "created_unix_s": time.time(),
                 "lidarpilot_version": version, **header}
+        try:
+            self._contract = PolicyContract.from_metadata(header["contract"])
+        except (KeyError, ValueError) as e:  # the daemon's header always has one: a caller's mistake
+            self.error = f"header not written: no readable contract in it ({type(e).__name__}: {e})"
+            return
         try:
             self._w = McapWriter(self.path, profile=PROFILE, library=f"lidarpilot {version}",
                                  chunk_size=chunk_size, chunk_interval_s=chunk_interval_s, auto_chunk=False)
@@ -92,8 +116,12 @@ class McapRecorder:
                                                                      schema_ids[ch.schema_name])
             self._w.add_metadata("lidarpilot", {k: json.dumps(v, sort_keys=True, default=str)
                                                 for k, v in head.items()})
+            self._bytes = self._w.bytes_written
         except OSError as e:
             self._failed("header", e)
+            return
+        self._thread = threading.Thread(target=self._run, name="flight-record", daemon=True)
+        self._thread.start()
 
     @property
     def failed(self) -> bool:
@@ -101,18 +129,16 @@ class McapRecorder:
 
     @property
     def decisions_dropped(self) -> int:
+        """Decisions not in the file: after a failure, dropped from a full queue, or lost with a failed chunk."""
         return self.decisions - self.decisions_written
 
     def stats(self) -> dict[str, Any]:
-        """For the daemon's report: FlightRecorder's keys plus format, events, bytes, chunks."""
-        w = self._w
+        """For the daemon's report: FlightRecorder's keys plus format, events, bytes, chunks, queue_dropped."""
         return {"path": self.path, "format": "mcap", "decisions_written": self.decisions_written,
-                "decisions_dropped": self.decisions_dropped, "events": self.events,
-                "bytes": self._bytes, "chunks": self._chunks if w is None else w.chunks_written, "error": self.error}
+                "decisions_dropped": self.decisions_dropped, "events": self.events, "bytes": self._bytes,
+                "chunks": self._chunks, "queue_dropped": self.queue_dropped, "error": self.error}
 
-    _bytes = 0
-    _chunks = 0
-
+    # -- the writer thread ------------------------------------------------------------------------------
     def _failed(self, what: str, e: OSError) -> None:
         """Close the file after a write error, without raising; keep the first error."""
         if self.error is None:
@@ -125,76 +151,116 @@ class McapRecorder:
             except OSError:
                 return  # the descriptor is closed all the same
 
-    def _add(self, messages: list[tuple[str, bytes]], t_ns: int) -> None:
-        """Messages of one decision or event, then the chunk if it is due: a chunk holds whole decisions."""
+    def _write_chunk(self) -> None:
         w = self._w
-        for topic, data in messages:
+        w.write_chunk()
+        self.decisions_written = self._decisions_added
+        self._bytes, self._chunks = w.bytes_written, w.chunks_written
+
+    def _run(self) -> None:
+        """Take queued items until the end (None): messages into chunks, a chunk out when due - or when
+        nothing came for chunk_interval_s (the daemon waiting for its lidar: what it has is written)."""
+        while True:
+            try:
+                item = self._q.get(timeout=self.chunk_interval_s)
+            except queue.Empty:
+                if self._w is not None and self._w.buffered_messages:
+                    self._guarded(self._write_chunk, "a chunk")
+                continue
+            if item is None:
+                self._guarded(self._finish, "the record's end")
+                return
+            if self._w is not None:
+                self._guarded(self._take, item[0], item)
+
+    def _guarded(self, fn, what: str, *args: Any) -> None:
+        try:
+            fn(*args)
+        except OSError as e:
+            self._failed(what, e)
+        except Exception as e:  # never expected; the record stops, the daemon goes on
+            self._failed(what, OSError(f"{type(e).__name__}: {e}"))
+
+    def _take(self, item: tuple) -> None:
+        kind, payload, t_ns = item
+        w = self._w
+        if kind == "metadata":
+            w.add_metadata(*payload)
+            return
+        for topic, data in payload:
             w.add_message(self._topic_ids[topic], t_ns, t_ns, data)
             if topic == T_DECISION:
                 self._decisions_added += 1
-        if w.chunk_due:
-            w.write_chunk()
-            self.decisions_written = self._decisions_added
-        self._bytes = w.bytes_written
+        if w.chunk_due:  # after a whole decision or event: a chunk holds whole decisions
+            self._write_chunk()
+        else:
+            self._bytes = w.bytes_written
+
+    def _finish(self) -> None:
+        w = self._w
+        if w is None:
+            return
+        w.finish()
+        self.decisions_written = self._decisions_added
+        self._bytes, self._chunks = w.bytes_written, w.chunks_written
+        self._w = None
+
+    def _put(self, item: tuple) -> None:
+        try:
+            self._q.put_nowait(item)
+        except queue.Full:
+            with self._count_lock:
+                self.queue_dropped += 1
 
     # -- the Sink interface ---------------------------------------------------------------------------
     def open(self, header: dict[str, Any]) -> None:
         """Opened in __init__ (the header is its first metadata record)."""
 
     def lidar_setup(self, setup: dict[str, Any]) -> None:
-        with self._lock:
-            if self._w is None:
-                return
-            try:
-                self._w.add_metadata("lidar_setup", encode_lidar_setup(setup))
-            except OSError as e:
-                self._failed("lidar setup", e)
-                return
+        if self._w is None or self._closed:
+            return
+        self._put(("metadata", ("lidar_setup", encode_lidar_setup(setup)), 0))
         text = ", ".join(f"{k} {setup[k]}" for k in ("model", "mode", "sample_rate_hz", "baudrate") if k in setup)
         # at the time of the last decision or event: the daemon's clock (which may not be time.monotonic())
         t_s = time.monotonic() if self._last_t_s is None else self._last_t_s
         self.event(Event(t_s, "lidar_setup", "info", "lidar", f"lidar identified: {text}"))
 
     def decision(self, frame: Any) -> None:
-        with self._lock:
+        with self._count_lock:
             self.decisions += 1
-            self._last_t_s = frame.t_s
-            if self._w is None or self._contract is None:
-                return
-            what = f"decision {frame.i}"
-            try:
-                self._add(encode_frame(frame, self._contract, self._offset_s), log_time_ns(frame.t_s, self._offset_s))
-            except OSError as e:
-                self._failed(what, e)
-            except Exception as e:  # a frame we cannot encode: say so, never raise into the loop
-                self.error = self.error or f"{what} not encoded: {type(e).__name__}: {e}"
-                self._failed(what, OSError(self.error))
+        self._last_t_s = frame.t_s
+        if self._w is None or self._closed:
+            return
+        try:
+            item = ("decision", encode_frame(frame, self._contract, self._offset_s),
+                    log_time_ns(frame.t_s, self._offset_s))
+        except Exception as e:  # a frame we cannot encode: say so, never raise into the loop
+            self.error = self.error or f"decision {frame.i} not encoded: {type(e).__name__}: {e}"
+            return
+        self._put(item)
 
     def event(self, event: Event) -> None:
-        with self._lock:
+        with self._count_lock:
             self.events += 1
-            self._last_t_s = event.t_s
-            if self._w is None:
-                return
-            try:
-                self._add([encode_event(event, self._offset_s)], log_time_ns(event.t_s, self._offset_s))
-            except OSError as e:
-                self._failed(f"event {event.kind}", e)
+        self._last_t_s = event.t_s
+        if self._w is None or self._closed:
+            return
+        self._put(("event", [encode_event(event, self._offset_s)], log_time_ns(event.t_s, self._offset_s)))
 
     def close(self) -> None:
-        """Write the last chunk, the summary and the footer, and close (never raises)."""
-        with self._lock:
-            w = self._w
-            if w is None:
-                return
-            try:
-                w.finish()
-            except OSError as e:
-                self._failed("the record's end", e)
-                return
-            self._bytes, self._chunks = w.bytes_written, w.chunks_written
-            self.decisions_written = self._decisions_added
-            self._w = None
+        """Write what is queued, the last chunk, the summary and the footer, and close (never raises; waits
+        CLOSE_TIMEOUT_S at most for a stalled disk)."""
+        if self._closed:
+            return
+        self._closed = True
+        t = self._thread
+        if t is None:
+            return
+        with contextlib.suppress(queue.Full):  # a stalled disk: the join below gives up too
+            self._q.put(None, timeout=self.CLOSE_TIMEOUT_S)
+        t.join(self.CLOSE_TIMEOUT_S)
+        if t.is_alive() and self.error is None:
+            self.error = f"the record's end not written: the disk took no write for {self.CLOSE_TIMEOUT_S:g} s"
 
 
 def open_record(path: str | Path, header: dict[str, Any]) -> McapRecorder | FlightRecorder:

@@ -6,9 +6,12 @@ from __future__ import annotations
 
 import io
 import json
+import os
+import shutil
 import struct
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +37,7 @@ from runtime.flight.recorder import McapRecorder
 from runtime.flight.recorder import open_record as open_sink
 from runtime.record import FlightRecorder
 from runtime.telemetry import Event
+from tests.waits import wait_until
 
 CONTRACT = PolicyContract()
 HEADER = {"model": {"name": "test"}, "contract": CONTRACT.to_metadata(), "config": {"record": "x"}}
@@ -278,3 +282,36 @@ def test_record_check_command(tmp_path):
     bad.write_text("hello")
     r = _check_cli(bad)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "bad magic" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_stalled_disk_never_blocks_the_caller_and_drops_what_does_not_fit(tmp_path):
+    """The file is a pipe nobody reads yet: the writer thread blocks in write(), as on a stalled disk."""
+    r_fd, w_fd = os.pipe()
+    rec = McapRecorder(f"/proc/self/fd/{w_fd}", HEADER, chunk_interval_s=0.0)
+    os.close(w_fd)
+    frames = synthetic_frames(McapRecorder.QUEUE_ITEMS * 3, samples=1000)
+    for f in frames:  # returns: encoding and a queue slot, or a drop
+        rec.decision(f)
+    assert rec.queue_dropped > 0
+    out = tmp_path / "piped.mcap"
+    with open(out, "wb") as dst, os.fdopen(r_fd, "rb") as src:
+        drain = threading.Thread(target=lambda: shutil.copyfileobj(src, dst))
+        drain.start()
+        rec.close()
+        drain.join(30)
+    st = rec.stats()
+    assert st["error"] is None and st["decisions_written"] + st["decisions_dropped"] == len(frames)
+    assert st["decisions_dropped"] == rec.queue_dropped
+    with open_record(out) as rf:
+        chk = rf.check()
+    assert chk.complete and chk.decisions == st["decisions_written"]
+
+
+def test_what_waits_in_a_chunk_is_written_when_decisions_stop_coming(tmp_path):
+    rec = McapRecorder(tmp_path / "idle.mcap", HEADER, chunk_interval_s=0.2)
+    for f in synthetic_frames(2, samples=50):
+        rec.decision(f)
+    wait_until(lambda: rec.decisions_written == 2, 10.0, "the open chunk written after 0.2 s without a decision")
+    with open_record(tmp_path / "idle.mcap") as rf:
+        assert not rf.complete and rf.check().decisions == 2
+    rec.close()
