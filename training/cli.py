@@ -138,6 +138,9 @@ def evaluate_command(argv: list[str]) -> int:
                          "does: a blocked choice gives way to the next best clear action, none clear stops")
     _lidar_args(ap, "simulate this lidar profile (default: the model's contract's)",
                 "... in this scan mode (default: the contract's, where the profile has it)")
+    ap.add_argument("--decision-window", choices=["revolution", "fov"], default=None,
+                    help="decide at the start flag (revolution) or when the field of view's window closes "
+                         "(fov; runtime/lidar/window.py); default: the model's contract's")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
@@ -176,6 +179,8 @@ def evaluate_command(argv: list[str]) -> int:
         if args.model:  # compare on the model's own contract (actions, ranges)
             contract = load_onnx_policy(args.model).contract
         policy = make_baseline(args.policy, contract)
+    if args.decision_window is not None:  # the same network, decided at another time
+        contract = dataclasses.replace(contract, decision_window=args.decision_window)
     preset = preset_for_contract(contract, base)
     try:
         preset = simulated_lidar(preset, args.lidar_model, args.lidar_mode)
@@ -195,7 +200,7 @@ def evaluate_command(argv: list[str]) -> int:
                               shield=SupervisorSettings() if args.shield else None, contract=contract)
     metrics = summarise(results)
     label = (f"{args.policy}{' + shield' if args.shield else ''} on {args.world}, "
-             f"{preset.lidar_model} {preset.lidar_mode}")
+             f"{preset.lidar_model} {preset.lidar_mode}, decided per {contract.decision_window}")
     shield_info, shield_text = {}, ""
     if args.shield:
         shield_info = {"shield_overrides": sum(r.shield_overrides for r in results),
@@ -209,6 +214,7 @@ def evaluate_command(argv: list[str]) -> int:
             "model": args.model, "randomised": args.randomise, "start_clearance_m": clearance,
             "shield": args.shield, **shield_info, "trajectories_png": png,
             "lidar_model": preset.lidar_model, "lidar_mode": preset.lidar_mode,
+            "decision_window": contract.decision_window,
             "device_differences": [dataclasses.asdict(d) for d in differences],
             "per_episode": [r.to_dict() for r in results],
         })

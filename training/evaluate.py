@@ -80,7 +80,7 @@ class EpisodeResult:
 
 def preset_for_contract(contract: PolicyContract, base: PaperPreset | None = None) -> PaperPreset:
     """The evaluation task for a model: its contract (actions, range clip, goal radius, lidar model and
-    mode), the paper task otherwise, no domain randomisation."""
+    mode, decision window), the paper task otherwise, no domain randomisation."""
     base = base or PaperPreset()
     return dataclasses.replace(
         base,
@@ -90,6 +90,7 @@ def preset_for_contract(contract: PolicyContract, base: PaperPreset | None = Non
         goal_radius_m=contract.goal_radius_m,
         lidar_model=contract.lidar_model,
         lidar_mode=contract.lidar_mode,
+        decision_window=contract.decision_window,
     )
 
 

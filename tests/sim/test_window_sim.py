@@ -5,6 +5,8 @@ seed gives the same observations."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -147,3 +149,21 @@ def test_action_latency_stays_inside_the_window_being_measured():
         rev = env.last_revolution
         np.testing.assert_allclose(np.diff(rev.t_s), env.sim.lidar.sample_period_s, rtol=1e-6)
         assert 1 / 8.6 < rev.t_complete_s - rev.t_s[0] + env.sim.lidar.sample_period_s < 1 / 7.5
+
+
+def test_evaluate_overrides_the_models_decision_window(tmp_path, capsys):
+    from training.cli import evaluate_command
+
+    runs = {}
+    for dw in ("revolution", "fov"):
+        out = tmp_path / f"{dw}.json"
+        assert evaluate_command(["--model", "models/paper-room.onnx", "--episodes", "1", "--seed", "3",
+                                 "--decision-window", dw, "--json", str(out), "--png", str(tmp_path / "x.png")]) == 0
+        assert f"decided per {dw}" in capsys.readouterr().out
+        runs[dw] = json.loads(out.read_text())
+        assert runs[dw]["decision_window"] == dw
+    # the same network and seed, other decision times: another path
+    assert runs["fov"]["per_episode"][0]["path_length_m"] != runs["revolution"]["per_episode"][0]["path_length_m"]
+    with pytest.raises(SystemExit) as e:
+        evaluate_command(["--model", "models/paper-room.onnx", "--decision-window", "flag"])
+    assert e.value.code == 2 and "--decision-window: invalid choice: 'flag'" in capsys.readouterr().err
