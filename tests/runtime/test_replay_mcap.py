@@ -16,6 +16,7 @@ import dataclasses
 import io
 import json
 import subprocess
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -232,6 +233,22 @@ def test_a_v1_json_lines_record_replays_by_its_content_and_refuses_rebin(tmp_pat
     assert r.returncode == 0 and "5 decisions replayed, 0 differ" in r.stdout, r.stdout + r.stderr
     line = one_error_line(run_replay(path, "--model", models["goal"], "--rebin"), f"record {path}: ")
     assert "holds the bins, not the raw samples: --rebin needs an MCAP record" in line
+
+
+def test_replay_and_rebin_stream_the_record(tmp_path, models):
+    policy = Policy.load(models["goal"])
+    chunk = 1 << 18
+    path = write_record(tmp_path / "long.mcap", policy, frames_of(policy, 300), chunk_size=chunk)
+    size = path.stat().st_size
+    tracemalloc.start()
+    try:
+        result = replay_file(path, policy, rebin=True)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert result.decisions == 300 and result.n_differing == 0
+    # a chunk and its parts at a time (~2.6 chunks measured), not the file (19 chunks)
+    assert size > 16 * chunk and peak < 4 * chunk, f"peak {peak} B traced while re-binning a {size} B record"
 
 
 # -- bad input --------------------------------------------------------------------------------------------
