@@ -234,13 +234,20 @@ def export_command(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(
         prog="lidarpilot export",
         description="Export a checkpoint to one self-contained ONNX file carrying its contract.")
-    ap.add_argument("--checkpoint", required=True, help="best.pt or last.pt of a run")
+    source = ap.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", help="best.pt or last.pt of a run")
+    source.add_argument("--model", help="an exported FILE.onnx, copied with its contract changed (the network "
+                                        "untouched): with --decision-window")
     ap.add_argument("--out", required=True, help="FILE.onnx")
     ap.add_argument("--eval-json", action="append", default=[],
                     help="evaluation JSON(s) to record in the file's metadata (repeatable)")
+    ap.add_argument("--decision-window", choices=["revolution", "fov"], default=None,
+                    help="with --model: the decision window the copy's contract records")
     args = ap.parse_args(argv)
+    if (args.model is None) != (args.decision_window is None):
+        ap.error("--decision-window goes with --model (and --model needs a change to make)")
 
-    from training.export import export_checkpoint
+    from training.export import export_checkpoint, recontract
 
     evals = {}
     for path in args.eval_json:
@@ -248,9 +255,19 @@ def export_command(argv: list[str]) -> int:
         d.pop("per_episode", None)
         evals[str(d.get("world", path))] = d
     try:
-        report = export_checkpoint(args.checkpoint, args.out, evaluation=evals or None)
+        if args.model is not None:
+            report = recontract(args.model, args.out, evaluation=evals or None,
+                                decision_window=args.decision_window)
+        else:
+            report = export_checkpoint(args.checkpoint, args.out, evaluation=evals or None)
     except FileNotFoundError as e:
         print(f"lidarpilot export: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:  # onnx's own errors for a file that is not a model: one line, not a traceback
+        if args.model is None:
+            raise
+        print(f"lidarpilot export: {args.model}: {str(e).splitlines()[0] if str(e) else type(e).__name__}",
+              file=sys.stderr)
         return 2
     print(f"wrote {args.out} ({report.size_bytes} bytes); onnx.checker ok; onnxruntime vs torch on "
           f"{report.n_compared} observations: max abs error {report.max_abs_error:.3g}")

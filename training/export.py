@@ -26,7 +26,8 @@ from runtime.observation import observation_bounds
 from training.dqn import QNetwork
 from training.presets import preset_from_dict
 
-__all__ = ["ExportReport", "export_network", "export_checkpoint", "INPUT_NAME", "OUTPUT_NAME", "MAX_ABS_ERROR"]
+__all__ = ["ExportReport", "export_network", "export_checkpoint", "recontract", "INPUT_NAME", "OUTPUT_NAME",
+           "MAX_ABS_ERROR"]
 
 INPUT_NAME = "observation"
 OUTPUT_NAME = "q_values"
@@ -130,3 +131,45 @@ def export_checkpoint(
         "evaluation": evaluation or {},
     }
     return export_network(net, contract, out, extra=extra)
+
+
+def recontract(
+    model: str | Path, out: str | Path, *, evaluation: dict[str, Any] | None = None, n_compare: int = 1000,
+    seed: int = 0, **changes: Any,
+) -> ExportReport:
+    """Copy an exported `model` to `out` with its contract changed (`changes`: PolicyContract fields, e.g.
+    decision_window="fov"), the network untouched: the same weights decided under another rule. The other
+    metadata (lidarpilot.training, ...) is kept; `evaluation` replaces lidarpilot.evaluation. Checked with
+    onnx.checker and by comparing both files' outputs in onnxruntime (max_abs_error: 0 for a faithful copy).
+    ContractError for a file without a valid contract or a bad change; ValueError for an unknown field."""
+    import dataclasses
+
+    import onnx
+    import onnxruntime as ort
+
+    src, out = Path(model), Path(out)
+    m = onnx.load(str(src), load_external_data=False)
+    md = {p.key: p.value for p in m.metadata_props}
+    contract = PolicyContract.from_metadata(md)
+    unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(PolicyContract)})
+    if unknown:
+        raise ValueError(f"recontract: no contract field {', '.join(unknown)}")
+    new = dataclasses.replace(contract, **changes)
+    extras = {k: v for k, v in md.items() if k not in contract.to_metadata()}
+    if evaluation is not None:
+        extras["lidarpilot.evaluation"] = json.dumps(evaluation, sort_keys=True)
+    new_md = {**new.to_metadata(), **extras}
+    del m.metadata_props[:]
+    for k, v in new_md.items():
+        entry = m.metadata_props.add()
+        entry.key, entry.value = k, v
+    onnx.checker.check_model(m, full_check=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save_model(m, str(out), save_as_external_data=False)
+
+    low, high = observation_bounds(new.observation)
+    x = np.random.default_rng(seed).uniform(low, high, size=(n_compare, new.observation.obs_size)).astype(np.float32)
+    q = [ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).run([OUTPUT_NAME], {INPUT_NAME: x})[0]
+         for p in (src, out)]
+    return ExportReport(out, out.stat().st_size, n_compare, float(np.max(np.abs(q[0] - q[1]))), new_md)
+

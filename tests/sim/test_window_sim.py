@@ -167,3 +167,27 @@ def test_evaluate_overrides_the_models_decision_window(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         evaluate_command(["--model", "models/paper-room.onnx", "--decision-window", "flag"])
     assert e.value.code == 2 and "--decision-window: invalid choice: 'flag'" in capsys.readouterr().err
+
+
+def test_export_copies_a_model_with_another_decision_window(tmp_path, capsys):
+    import onnx
+
+    from runtime.policy import Policy
+    from training.cli import export_command
+
+    out = tmp_path / "fov.onnx"
+    assert export_command(["--model", "models/paper-room.onnx", "--decision-window", "fov", "--out", str(out)]) == 0
+    assert "max abs error 0" in capsys.readouterr().out  # the same network
+    assert Policy.load(out).contract.decision_window == "fov"
+    md = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
+    old = {p.key: p.value for p in onnx.load("models/paper-room.onnx").metadata_props}
+    assert md["lidarpilot.training"] == old["lidarpilot.training"]  # the run's record kept
+    assert md["lidarpilot.evaluation"] == old["lidarpilot.evaluation"]
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"\x00garbage" * 10)
+    assert export_command(["--model", str(bad), "--decision-window", "fov", "--out", str(tmp_path / "o.onnx")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"lidarpilot export: {bad}: ") and err.count("\n") == 1
+    with pytest.raises(SystemExit) as e:
+        export_command(["--model", "models/paper-room.onnx", "--out", str(tmp_path / "o.onnx")])
+    assert e.value.code == 2 and "--decision-window goes with --model" in capsys.readouterr().err
