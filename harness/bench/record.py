@@ -1,10 +1,16 @@
 """`lidarpilot bench record`: what recording costs per decision, MCAP (v2) vs JSON lines (v1) vs none.
 
-Frames are A1M8 Sensitivity revolutions (8 kHz at ~8 revolutions/s: ~1000 samples each, angles on the wire's
-1/64 degree grid, distances on its 1/4 mm grid, about a fifth without a return), built once before timing,
-so what is timed is the sink's work only: encoding the decision's messages and writing them to a file in a
-temporary directory. Printed: CPU time per decision (process time, so a loaded machine's waits are not
-counted), as % of one core at 8 decisions/s (the issue's limit: 1%), and the file size per hour of driving.
+1. The sinks alone. Frames are A1M8 Sensitivity revolutions (8 kHz at ~8 revolutions/s: ~1000 samples
+each, angles on the wire's 1/64 degree grid, distances on its 1/4 mm grid, about a fifth without a return),
+built once before timing, so what is timed is the sink's work only: encoding the decision's messages and
+writing them to a file in a temporary directory. Printed: CPU time per decision (process time, so a loaded
+machine's waits are not counted; the MCAP recorder's writer thread included), as % of one core at 8
+decisions/s (the issue's limit: 1%), and the file size per hour of driving.
+
+2. With `--daemon-decisions N`: the real daemon (`lidarpilot run` against `lidarpilot emulate`, A1M8 at its
+Sensitivity mode, the paper's 183-124-124-5 network) recording nothing, JSON lines and MCAP, in turns,
+`--rounds` times: its control loop's CPU share and decision latency p50/p99 from its report, side by side.
+On a loaded machine the CPU share's noise can exceed the difference measured in 1.
 """
 
 from __future__ import annotations
@@ -79,6 +85,38 @@ def _time_sink(make: Callable[[], object] | None, frames: list[DecisionFrame], r
     return best / len(frames), size // max(1, len(frames))
 
 
+def _daemon_runs(decisions: int, rounds: int, seed: int) -> None:
+    import statistics
+
+    from harness.bench.daemon import START_POSE, _make_models
+    from harness.closed_loop import run_closed_loop
+
+    print(f"daemon: {decisions} decisions per run, {rounds} rounds, modes in turn (median over rounds)")
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        model, _ = _make_models(work, seed)
+        rows: dict[str, list[dict]] = {"none": [], "jsonl (v1)": [], "mcap (v2)": []}
+        record = {"none": [], "jsonl (v1)": ["--record", str(work / "r.jsonl")],
+                  "mcap (v2)": ["--record", str(work / "r.mcap")]}
+        for _ in range(rounds):
+            for mode in rows:
+                res = run_closed_loop(model, [(3.0, 0.0)], start_pose=tuple(map(float, START_POSE.split(","))),
+                                      seed=seed, timeout_s=decisions / 8 + 90, workdir=work / "loop",
+                                      exit_on_goal=False,
+                                      daemon_args=["--max-decisions", str(decisions), *record[mode]])
+                if res.daemon_rc != 0:
+                    raise RuntimeError(f"daemon ({mode}) exited {res.daemon_rc}: {res.daemon_stderr[-2000:]}")
+                rows[mode].append(res.report)
+        for mode, reps in rows.items():
+            cpu = statistics.median(r["loop"]["cpu_share"] for r in reps)
+            p50 = statistics.median(r["latency_ms"]["p50"] for r in reps)
+            p99 = statistics.median(r["latency_ms"]["p99"] for r in reps)
+            rec = reps[-1].get("record") or {}
+            print(f"  {mode:11s} loop CPU {cpu * 100:6.2f} % of a core  latency p50 {p50:6.2f} ms  p99 {p99:6.2f} ms"
+                  + (f"  record {rec.get('decisions_written')} decisions written, {rec.get('decisions_dropped')} "
+                     "dropped" if rec else ""))
+
+
 def main(argv: list[str] | None = None) -> int:
     from runtime.flight.recorder import McapRecorder
     from runtime.record import FlightRecorder
@@ -87,6 +125,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--decisions", type=int, default=400, help="decisions per run (default 400: 50 s at 8 Hz)")
     ap.add_argument("--repeats", type=int, default=3, help="runs per sink, best taken (default 3)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--daemon-decisions", type=int, default=0,
+                    help="also run the real daemon this many decisions per mode (default 0: not)")
+    ap.add_argument("--rounds", type=int, default=2, help="daemon runs per mode, in turns (default 2)")
     args = ap.parse_args(argv)
     contract = PolicyContract()
     frames = synthetic_frames(args.decisions, seed=args.seed, contract=contract)
@@ -105,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
             mb_h = size * DECISION_RATE_HZ * 3600 / 1e6
             print(f"  {name:11s} {per_s * 1e3:7.3f} ms/decision  {share:6.3f} % of a core at "
                   f"{DECISION_RATE_HZ:g} decisions/s  {size / 1e3:7.2f} kB/decision  {mb_h:8.1f} MB/hour")
+    if args.daemon_decisions > 0:
+        _daemon_runs(args.daemon_decisions, args.rounds, args.seed)
     return 0
 
 
