@@ -14,6 +14,7 @@ import socket
 import struct
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -28,6 +29,7 @@ from runtime.lidar.revolution import Revolution
 from runtime.telemetry import DecisionFrame, Event
 from tests.waits import wait_until
 
+ROOT = Path(__file__).resolve().parents[2]
 SUB = ["foxglove.websocket.v1"]
 CONTRACT = PolicyContract()
 SCHEMA_OF = {c.topic: c.schema for c in CHANNELS}
@@ -313,7 +315,7 @@ def test_a_port_in_use_is_a_one_line_error(server):
 
 
 def test_run_with_a_port_in_use_exits_2_before_any_device(server, tmp_path):
-    model = os.path.join(os.path.dirname(__file__), "..", "..", "models", "paper-room.onnx")
+    model = ROOT / "models" / "paper-room.onnx"
     proc = subprocess.run([sys.executable, "-m", "runtime.cli", "run", "--model", model, "--lidar", "/dev/null/x",
                            "--base", "kobuki:/dev/null/y", "--goal", "1,0", "--live", f"127.0.0.1:{server.port}"],
                           capture_output=True, text=True, timeout=60)
@@ -435,3 +437,26 @@ def test_emulate_live_port_in_use_exits_2(server):
                            "--live", f"127.0.0.1:{server.port}"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "already in use" in proc.stderr and "Traceback" not in proc.stderr
     assert proc.stdout == ""  # no device was served
+
+
+def test_the_shipped_layout_names_only_served_topics_and_fields():
+    from sim.devices.live_truth import TRUTH_CHANNELS
+
+    layout = json.loads((ROOT / "docs" / "foxglove-layout.json").read_text())
+    served = {c.topic: c.schema for c in (*CHANNELS, *TRUTH_CHANNELS)}
+    panels = layout["configById"]
+
+    def panel_ids(node) -> list[str]:
+        return [node] if isinstance(node, str) else panel_ids(node["first"]) + panel_ids(node["second"])
+
+    assert sorted(panel_ids(layout["layout"])) == sorted(panels)
+    (three_d,) = [v for k, v in panels.items() if k.startswith("3D!")]
+    assert {"/lidar/points", "/policy/bins", "/sim/scene"} <= set(three_d["topics"]) <= set(served)
+    (plot,) = [v for k, v in panels.items() if k.startswith("Plot!")]
+    for path in plot["paths"]:
+        topic, *fields = path["value"].split(".")
+        assert topic in served and fields[0] in served[topic]["properties"], path["value"]
+    (log,) = [v for k, v in panels.items() if k.startswith("RosOut!")]
+    assert served[log["topicToRender"]]["title"] == "foxglove.Log"
+    (raw,) = [v for k, v in panels.items() if k.startswith("RawMessages!")]
+    assert raw["topicPath"] == "/policy/decision"
