@@ -20,6 +20,9 @@ supervisor is not re-run (its inputs - reader state, base state, timing - are no
 model or record that cannot be read, or any malformed record (a line that is not JSON or not an object, a
 missing or wrong-typed field, bad base64, the wrong number of bins, no header, ...), with one line
 `lidarpilot replay: error: record FILE: line N: ...` and never a traceback.
+
+`lidarpilot replay` reads the MCAP record (v2) too, chosen by the file's first bytes, and with `--rebin`
+rebuilds observations from its raw samples: runtime/flight/replay.py, docs/replay.md.
 """
 
 from __future__ import annotations
