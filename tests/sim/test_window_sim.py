@@ -191,3 +191,20 @@ def test_export_copies_a_model_with_another_decision_window(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         export_command(["--model", "models/paper-room.onnx", "--out", str(tmp_path / "o.onnx")])
     assert e.value.code == 2 and "--decision-window goes with --model" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(120)
+def test_training_on_fov_windows_records_them(tmp_path):
+    from runtime.contract import PolicyContract
+    from training.train import train
+
+    preset = get_preset("robust", decision_window="fov", learning_starts=100, buffer_size=2_000,
+                        eval_interval_steps=200, eval_episodes=2, checkpoint_interval_steps=200,
+                        exploration_steps=200, num_envs=2, max_episode_steps=40, batch_size=32, train_frequency=1,
+                        vector_mode="sync")
+    assert preset.dr_action_latency_ms[1] > 0  # the latency path runs under the window too
+    res = train(preset, "paper", 200, 0, tmp_path / "run", progress=False)
+    assert res.steps == 200
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["preset"]["decision_window"] == "fov"
+    assert PolicyContract.from_metadata(config["contract"]).decision_window == "fov"
