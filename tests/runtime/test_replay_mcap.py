@@ -365,6 +365,8 @@ def test_a_malformed_decision_is_a_record_error_naming_the_message(recorded, tmp
         msg = str(e.value)
         assert msg.startswith(f"record {path}: /policy/decision message ") and needle in msg, msg
         assert "\n" not in msg and len(msg) < 400
+        line = one_error_line(run_replay(path, "--model", models["goal"], *["--rebin"] * rebin), "")
+        assert line == f"lidarpilot replay: error: {msg}"
 
 
 BAD_PAIRING = [
