@@ -33,7 +33,7 @@ from runtime.contract import ContractError, PolicyContract
 from runtime.flight.channels import T_DECISION, T_POINTS, ChannelDecodeError, decision_obs, points_to_samples
 from runtime.flight.mcap_reader import McapMessage, RecordFile, open_record
 from runtime.lidar.revolution import Revolution
-from runtime.record import _F32_MAX, FORMAT, RecordError, _is_int, _short
+from runtime.record import _F32_MAX, FORMAT, RecordError, _is_int, _json_kind, _short
 
 __all__ = ["RecordedRevolution", "RecordedStep", "revolutions", "decisions", "record_contract", "opened"]
 
@@ -192,7 +192,7 @@ class _DecisionParser:
         except ValueError:
             raise self._error(index, None, "not JSON") from None
         if not isinstance(d, dict):
-            raise self._error(index, None, f"a decision must be a JSON object, got {type(d).__name__}")
+            raise self._error(index, None, f"a decision must be a JSON object, got {_json_kind(d)}")
         i = d.get("i")
         try:
             return self._step(index, msg, d)

@@ -351,7 +351,7 @@ BAD_DECISIONS = [
     ("t_s_null", decision_change(1, t_s=None), "'t_s' must be a number, got None"),
     ("not_json", lambda t, k, m: b"{not json" if (t, k) == (T_DECISION, 2) else m, "message 2: not JSON"),
     ("a_list", lambda t, k, m: [1, 2] if (t, k) == (T_DECISION, 2) else m, "message 2: a decision must be a JSON "
-                                                                           "object, got list"),
+                                                                           "object, got a list"),
 ]
 
 
