@@ -148,7 +148,8 @@ class LiveServer:
                  encode_event: Callable[[Event, float], tuple[str, bytes]] | None = None,
                  name: str = "lidarpilot", clock: Callable[[], float] = time.monotonic,
                  max_queue_bytes: int = MAX_QUEUE_BYTES, max_clients: int = MAX_CLIENTS,
-                 encode_in_loop: bool = False, poll_s: float = POLL_S, socket_sndbuf: int | None = None):
+                 encode_in_loop: bool = False, poll_s: float = POLL_S, socket_sndbuf: int | None = None,
+                 handshake_timeout_s: float = HANDSHAKE_TIMEOUT_S):
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
         self.channels = list(channels)
@@ -165,6 +166,7 @@ class LiveServer:
         self.max_queue_bytes, self.max_clients = int(max_queue_bytes), int(max_clients)
         self.encode_in_loop = encode_in_loop
         self.poll_s = float(poll_s)
+        self.handshake_timeout_s = float(handshake_timeout_s)
         self._sndbuf = socket_sndbuf
         self._pending: collections.deque = collections.deque(maxlen=PENDING_FRAMES)
         self._events: collections.deque = collections.deque(maxlen=PENDING_EVENTS)
@@ -276,9 +278,8 @@ class LiveServer:
                 self._pending.append(("frame", frame, self._ns(frame.t_s)))
             if not self.poll_s:
                 self._wake()
-        except Exception as e:  # never into the loop
-            self.counts["decision_errors"] += 1
-            self.error = self.error or f"decision: {type(e).__name__}: {e}"
+        except Exception as e:  # never into the loop; the view goes on with the next frame
+            self._count_error("decision_errors", e)
 
     def event(self, event: Event) -> None:
         try:
@@ -290,8 +291,7 @@ class LiveServer:
             if not self.poll_s:
                 self._wake()
         except Exception as e:
-            self.counts["event_errors"] += 1
-            self.error = self.error or f"event: {type(e).__name__}: {e}"
+            self._count_error("event_errors", e)
 
     def publish(self, topic: str, payload: bytes | Callable[[], bytes], t_s: float | None = None) -> bool:
         """Send one message on `topic` (any thread), within its rate; `payload` may be a function, called only
@@ -317,7 +317,15 @@ class LiveServer:
                 "frames_rate_limited": c["frames_rate_limited"], "frames_overtaken": c["frames_overtaken"],
                 "frames_sent": c["frames_sent"], "messages_sent": c["messages_sent"], "bytes_sent": c["bytes_sent"],
                 "events_sent": c["events_sent"], "events_dropped": c["events_dropped"],
-                "encode_errors": c["encode_errors"]}
+                "encode_errors": c["encode_errors"], "decision_errors": c["decision_errors"],
+                "event_errors": c["event_errors"]}
+
+    def _count_error(self, kind: str, e: Exception) -> None:
+        """A frame or event that could not be handled: counted, the first of each kind logged; the view goes on."""
+        self.counts[kind] += 1
+        if self.counts[kind] == 1:
+            log.error("live view: %s: %s: %s (counted in the report from now on)", kind.replace("_", " "),
+                      type(e).__name__, e)
 
     def _ns(self, t_s: float) -> int:
         return log_time_ns(t_s, self._unix_offset_s)
@@ -342,7 +350,7 @@ class LiveServer:
                 if self._events:
                     timeout = min(timeout, max(self._gate.wait_s("\0event"), 0.005))
                 if any(not c.open for c in self._clients):
-                    timeout = min(timeout, 0.25)
+                    timeout = min(timeout, 0.25, self.handshake_timeout_s / 2)
                 for key, _mask in sel.select(timeout):
                     if key.data is None:
                         self._accept()
@@ -511,10 +519,7 @@ class LiveServer:
                 try:
                     item = self._encoded(item)
                 except Exception as e:
-                    self.counts["encode_errors"] += 1
-                    if self.counts["encode_errors"] == 1:
-                        log.error("live view: a frame could not be encoded: %s: %s (counted from now on)",
-                                  type(e).__name__, e)
+                    self._count_error("encode_errors", e)
                     continue
                 self.counts["frames_sent"] += 1
             elif kind == "message":
@@ -530,8 +535,7 @@ class LiveServer:
             try:
                 topic, data = self._encode_event(event, self._unix_offset_s)
             except Exception as e:
-                self.counts["encode_errors"] += 1
-                log.debug("live view: event not encoded: %s", e)
+                self._count_error("encode_errors", e)
                 continue
             self.counts["events_sent"] += 1
             self._broadcast(topic, data, self._ns(event.t_s))
@@ -626,8 +630,9 @@ class LiveServer:
 
     def _expire_handshakes(self) -> None:
         now = time.monotonic()
-        for c in [c for c in self._clients if not c.open and now - c.t_connect > HANDSHAKE_TIMEOUT_S]:
-            self._drop(c, f"no WebSocket handshake within {HANDSHAKE_TIMEOUT_S:g} s: dropped")
+        limit = self.handshake_timeout_s
+        for c in [c for c in self._clients if not c.open and now - c.t_connect > limit]:
+            self._drop(c, f"no WebSocket handshake within {limit:g} s: dropped")
 
 
 def daemon_live_server(address: str, rate_hz: float, contract: Any, **options: Any) -> LiveServer:

@@ -8,6 +8,7 @@ by the decisions that went on being handed over after the client stopped reading
 from __future__ import annotations
 
 import base64
+import dataclasses
 import json
 import os
 import socket
@@ -19,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import websockets.exceptions
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from websockets.sync.client import connect
 
 from runtime.contract import PolicyContract
@@ -460,3 +463,76 @@ def test_the_shipped_layout_names_only_served_topics_and_fields():
     assert served[log["topicToRender"]]["title"] == "foxglove.Log"
     (raw,) = [v for k, v in panels.items() if k.startswith("RawMessages!")]
     assert raw["topicPath"] == "/policy/decision"
+
+
+# -- bad input -------------------------------------------------------------------------------------
+def raw_reply(port: int, data: bytes) -> bytes:
+    """What the server answers `data` with, until it closes the connection."""
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+        s.sendall(data)
+        out = b""
+        while chunk := s.recv(65536):
+            out += chunk
+    return out
+
+
+@pytest.mark.parametrize("request_head, status", [
+    (b"hello there\r\n\r\n", b"400"),
+    (b"POST / HTTP/1.1\r\nHost: x\r\n\r\n", b"405"),
+    (b"GET / HTTP/1.1\r\nHost: x\r\n\r\n", b"426"),  # a plain HTTP GET: no upgrade
+    (b"GET / HTTP/1.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\n"
+     b"Sec-WebSocket-Key: short\r\nSec-WebSocket-Protocol: foxglove.websocket.v1\r\n\r\n", b"400"),
+    (b"GET / HTTP/1.1\r\n" + b"X-Pad: " + b"a" * 9000 + b"\r\n", b"431"),
+])
+def test_garbage_requests_get_an_http_error_and_the_server_goes_on(server, request_head, status):
+    reply = raw_reply(server.port, request_head)
+    assert reply.startswith(b"HTTP/1.1 " + status), reply[:80]
+    with connect(uri(server), subprotocols=SUB, open_timeout=5) as client:
+        hello(client)
+
+
+def test_a_silent_connection_and_a_ninth_client_are_dropped():
+    srv = daemon_live_server("127.0.0.1:0", 10.0, CONTRACT, handshake_timeout_s=0.2, max_clients=2).start()
+    try:
+        assert raw_reply(srv.port, b"") == b""  # no handshake: closed after 0.2 s
+        with connect(uri(srv), subprotocols=SUB, open_timeout=5) as a, \
+                connect(uri(srv), subprotocols=SUB, open_timeout=5) as b:
+            hello(a), hello(b)
+            assert raw_reply(srv.port, b"").startswith(b"HTTP/1.1 503")
+        assert srv.stats()["clients_refused"] == 1
+    finally:
+        srv.close()
+
+
+@pytest.fixture
+def fast_server():
+    """No rate limit to speak of: every frame handed over is served."""
+    srv = daemon_live_server("127.0.0.1:0", 1e6, CONTRACT).start()
+    yield srv
+    srv.close()
+
+
+def test_a_frame_that_cannot_be_encoded_is_counted_and_the_view_goes_on(fast_server):
+    server = fast_server
+    with connect(uri(server), subprotocols=SUB, open_timeout=5) as client:
+        dec = hello(client)["/policy/decision"]["id"]
+        client.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": dec}]}))
+        wait_until(lambda: server.subscribed, 5.0, "subscribed")
+        server.decision(None)  # not a frame at all: counted in the loop's thread, never raised into it
+        server.decision(dataclasses.replace(make_frame(7), revolution=None))  # the server thread cannot encode it
+        wait_until(lambda: server.stats()["encode_errors"] == 1, 5.0, "the error counted")
+        assert server.stats()["decision_errors"] == 1
+        server.decision(make_frame(8, 300.0))
+        assert data_message(client.recv(timeout=5))[2]["i"] == 8
+    assert server.error is None and server.running
+
+
+@given(st.binary(max_size=300))
+@settings(max_examples=300)
+def test_any_bytes_into_the_frame_reader_are_messages_or_a_protocol_error(data):
+    reader = ws.FrameReader(max_message_bytes=200)
+    try:
+        for op, payload in reader.feed(data):
+            assert op in (ws.OP_TEXT, ws.OP_BINARY, ws.OP_CLOSE, ws.OP_PING, ws.OP_PONG) and len(payload) <= 200
+    except ws.ProtocolError as e:
+        assert e.code in (1002, 1007, 1009)
