@@ -9,8 +9,8 @@ tolerances and what no record can tell without a map. In short:
 
 - the encoder grid of each revolution: zero-distance samples sit on it (docs/rplidar.md), so a line through
   their angles against their index gives the revolution's start angle and encoder step;
-- scan rate: the sample rate (samples over time between the starts of consecutive revolutions) times the
-  mean encoder step / 360; its jitter: the spread of the per-revolution step (relative sd);
+- scan rate: the sample rate (samples over the time between the starts of revolutions half a record apart)
+  times the mean encoder step / 360; its jitter: the spread of the per-revolution step (relative sd);
 - the triangulation law: reported minus grid angle of every valid sample, fitted to
   -beam_angle + asin(beam_offset / distance) (the model's geometry, exact) by Gauss-Newton;
 - dropouts against geometric zeros: a dropout is the device's (a Markov chain in time, independent from one
@@ -37,6 +37,8 @@ from typing import Protocol
 
 import numpy as np
 
+from runtime.lidar.integrity import SHORT_RANGE_MM
+
 __all__ = ["Calibration", "FitValue", "CalibrationError", "fit_revolutions", "calibration_toml",
            "calibrate_command", "encoder_grid", "LIDAR_KEYS"]
 
@@ -47,6 +49,9 @@ GRID_RESIDUAL_DEG = 0.1
 """A zero more than this far off its revolution's grid line is not on the grid (refit without it)."""
 MIN_REVOLUTIONS = 20
 """Fewer complete revolutions than this: no fit (the standard errors would mean nothing)."""
+BEAM_LAW_MIN_MM = SHORT_RANGE_MM
+"""The triangulation law is fitted on returns from this far: nearer, the offset physical A1 units report falls
+from the geometry's value towards 0 (docs/rplidar.md; runtime/lidar/integrity.py SHORT_RANGE_MM)."""
 
 LIDAR_KEYS = ("scan_rate_hz", "rate_jitter_rel", "dropout_rate", "dropout_run_samples", "zero_quality_share",
               "low_quality_share", "beam_offset_mm", "beam_angle_deg")
@@ -177,7 +182,7 @@ def _beam_law(revs: list[_Rev]) -> tuple[float, float]:
     if not offs:
         return math.nan, math.nan
     off, d = np.concatenate(offs), np.concatenate(dists)
-    keep = d >= 100.0
+    keep = d >= BEAM_LAW_MIN_MM
     off, d = off[keep], d[keep]
     if off.size < 10 or np.ptp(1.0 / d) <= 0:
         return math.nan, math.nan
@@ -234,15 +239,33 @@ def _dropouts(revs: list[_Rev], adj: np.ndarray) -> tuple[float, float]:
     return float(rate), float(run)
 
 
+def _sample_rate(revs: list[_Rev], adj: np.ndarray, n: np.ndarray) -> float:
+    """Samples per second of the host's clock, from the starts of the revolutions (nan where none follow on).
+
+    Arrival times come in bursts (a read every few ms; the emulator's 10 ms steps), so one revolution's duration
+    says little, and the median of those is biased by the bursts' pattern. Instead: within each run of
+    revolutions that follow on, the samples between revolution i and i + m/2 over the time between their
+    starts, a median over i: each spans half the run (the bursts' error shrinks with the span), and a stall
+    or a backlog drained at start-up moves only the few spans that hold it."""
+    slopes = []
+    breaks = np.flatnonzero(~adj) + 1
+    for seg in np.split(np.arange(len(revs)), breaks):
+        if seg.size < 4:
+            continue
+        t0 = np.array([revs[i].t0 for i in seg])
+        c = np.concatenate([[0.0], np.cumsum(n[seg])[:-1]])
+        k = seg.size // 2
+        dt = t0[k:] - t0[:-k]
+        ok = dt > 0
+        slopes.append((c[k:] - c[:-k])[ok] / dt[ok])
+    return float(np.median(np.concatenate(slopes))) if slopes and sum(x.size for x in slopes) else math.nan
+
+
 def _point_estimates(revs: list[_Rev], nominal_sample_rate_hz: float) -> dict[str, float]:
     adj = _adjacent(revs)
     n = np.array([r.n for r in revs], float)
-    # the sample rate: samples between the starts of consecutive revolutions over the time between them
-    # (arrival times: their bursts average out over many revolutions)
-    pairs = np.flatnonzero(adj)
-    if pairs.size:
-        sr = float(n[pairs].sum() / sum(revs[i + 1].t0 - revs[i].t0 for i in pairs))
-    else:
+    sr = _sample_rate(revs, adj, n)
+    if not math.isfinite(sr):
         sr = nominal_sample_rate_hz
     steps = np.array([r.grid[1] for r in revs if r.grid is not None])
     if steps.size >= 2:
@@ -453,11 +476,11 @@ def calibrate_command(argv: list[str]) -> int:
         return _fail(f"record {args.record}: {e}")
     if cut:
         cal.notes.append(f"the record is cut ({cut}): fitted to its last complete decision")
-    print(cal.table())
     try:
         Path(args.out).write_text(calibration_toml(cal), encoding="utf-8")
     except OSError as e:
         return _fail(f"--out {args.out}: {e.strerror or e}")
+    print(cal.table())
     print(f"wrote {args.out}")
     return 0
 
