@@ -88,15 +88,24 @@ class McapReplayResult(ReplayResult):
         if self.rebin:
             out.update(same_observation=self.same_observation, contract_differences=self.contract_differences,
                        observations_differing=self.observations_differing if self.same_observation else None)
-            if not self.compared_q:  # Q-values of another contract's model are not compared
-                out["max_abs_q_diff"] = None
+        if not self.compared_q:  # Q-values of another contract's model are not compared
+            out["max_abs_q_diff"] = None
         return out
 
     def summary(self) -> str:
         if not self.rebin:
-            return super().summary()
+            if self.compared_q:
+                return super().summary()
+            return (f"{self.decisions} decisions replayed with the model's action table "
+                    f"({'; '.join(self.contract_differences)}): {self._agreement_text()}, {self.n_differing} differ")
+        return self._rebin_summary()
+
+    def _agreement_text(self) -> str:
         share = "n/a" if self.agreement is None else f"{100 * self.agreement:.1f}%"
-        agreement = f"agreement with the recorded actions {share} ({self.agreeing} of {self.decisions})"
+        return f"agreement with the recorded actions {share} ({self.agreeing} of {self.decisions})"
+
+    def _rebin_summary(self) -> str:
+        agreement = self._agreement_text()
         if self.same_observation:
             text = (f"{self.decisions} decisions re-binned from the raw samples with the recorded observation spec: "
                     f"{self.decisions - self.observations_differing} observations bit-identical to the recorded, ")

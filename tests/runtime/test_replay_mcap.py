@@ -214,6 +214,11 @@ def test_across_action_tables_rebin_compares_the_commands_not_the_indices(record
     assert out["max_abs_q_diff"] is None, "another action table's Q-values are not compared"
     assert out["contract_differences"] == ["decision_window 'revolution' -> 'fov'", "actions 5 -> 5 (other commands)"]
     assert any(f.action != 2 for f in recorded[1]), "the record needs turns for the indices to differ"
+    plain = run_replay(recorded[0], "--model", model)  # the same bins: no --rebin needed, the choice compared
+    assert plain.returncode == 0, plain.stdout + plain.stderr
+    assert plain.stdout.splitlines()[-1] == (f"{N} decisions replayed with the model's action table (decision_window "
+                                             f"'revolution' -> 'fov'; actions 5 -> 5 (other commands)): agreement "
+                                             f"with the recorded actions 100.0% ({N} of {N}), 0 differ")
 
 
 def test_another_contract_without_rebin_is_bad_input_that_names_rebin(recorded, models):
