@@ -11,6 +11,7 @@ import base64
 import dataclasses
 import json
 import os
+import re
 import socket
 import struct
 import subprocess
@@ -536,3 +537,21 @@ def test_any_bytes_into_the_frame_reader_are_messages_or_a_protocol_error(data):
             assert op in (ws.OP_TEXT, ws.OP_BINARY, ws.OP_CLOSE, ws.OP_PING, ws.OP_PONG) and len(payload) <= 200
     except ws.ProtocolError as e:
         assert e.code in (1002, 1007, 1009)
+
+
+def test_an_address_not_of_this_machine_is_a_one_line_error():
+    message = r"^live 192\.0\.2\.1:8765: cannot listen: not an address of this machine$"
+    with pytest.raises(LiveServerError, match=message):
+        daemon_live_server("192.0.2.1:8765", 10.0, CONTRACT).start()  # TEST-NET-1: nobody's
+
+
+@pytest.mark.parametrize("value, message", [
+    ("abc", "key 'live' 'abc': expected [HOST:]PORT"), (8765, "key 'live' must be a string"),
+    ("[::1]:70000", "key 'live' '[::1]:70000': expected [HOST:]PORT with PORT 0-65535"),
+])
+def test_config_live_is_checked_naming_the_key(value, message):
+    from runtime.config import ConfigError, load_config
+
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        load_config(None, {"live": value})
+    assert load_config(None, {"live": "0.0.0.0:1"}).live == "0.0.0.0:1"
