@@ -16,7 +16,7 @@ tolerances and what no record can tell without a map. In short:
 - dropouts against geometric zeros: a dropout is the device's (a Markov chain in time, independent from one
   revolution to the next), a geometric zero is the scene's (the same beam direction in the revolutions before
   and after). Among the samples whose beam direction returned in both neighbouring revolutions the zero share
-  is the dropout rate, and the chance that a zero follows a zero gives the mean run length;
+  is the dropout rate, and the chance that a zero follows two zeros gives the mean run length;
 - the quality mix: the share of zeros with quality 0, the share of valid samples with quality 8-14.
 
 Standard errors: the revolutions are cut into `blocks` consecutive blocks, every value is fitted on each, and
@@ -217,7 +217,7 @@ def _neighbour_valid(r: _Rev, other: _Rev, enc: np.ndarray) -> np.ndarray:
 
 def _dropouts(revs: list[_Rev], adj: np.ndarray) -> tuple[float, float]:
     """(dropout_rate, dropout_run_samples) from the samples whose beam direction returned in the previous and
-    the next revolution (so not a geometric zero): their zero share, and P(zero after zero) for the run."""
+    the next revolution (so not a geometric zero): their zero share, and P(zero after two zeros) for the run."""
     zeros = total = zz = z_first = 0
     for i in range(1, len(revs) - 1):
         prev, r, nxt = revs[i - 1], revs[i], revs[i + 1]
@@ -228,9 +228,12 @@ def _dropouts(revs: list[_Rev], adj: np.ndarray) -> tuple[float, float]:
         zero = ~r.valid
         zeros += int(np.count_nonzero(zero & clear))
         total += int(np.count_nonzero(clear))
-        pair = clear[:-1] & clear[1:]
-        z_first += int(np.count_nonzero(pair & zero[:-1]))
-        zz += int(np.count_nonzero(pair & zero[:-1] & zero[1:]))
+        # a zero that follows two zeros: the chain is memoryless, so P(zero | two zeros before) is its P(stay),
+        # while a lone zero of another cause (a grazing beam's miss, drawn sample by sample) seldom starts a pair
+        three = clear[:-2] & clear[1:-1] & clear[2:]
+        two_zeros = three & zero[:-2] & zero[1:-1]
+        z_first += int(np.count_nonzero(two_zeros))
+        zz += int(np.count_nonzero(two_zeros & zero[2:]))
     if total == 0:
         return math.nan, math.nan
     rate = zeros / total
