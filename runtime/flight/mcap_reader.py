@@ -367,8 +367,8 @@ class RecordFile:
                 return
             if rec is None:
                 if not self.complete:
-                    self.truncated_at_offset, self.cut_reason = offset, "the file ends after a complete record, " \
-                        "before the data section's end (no DataEnd, summary or footer)"
+                    self.truncated_at_offset, self.cut_reason = offset, (
+                        "the file ends after a complete record, with no DataEnd, summary or footer: its writer stopped")
                 return
             op, data, length = rec
             if op == Op.DATA_END:
