@@ -178,3 +178,34 @@ def test_emulate_with_a_bad_profile_exits_2_before_any_pty(tmp_path, capsys):
     assert emulate_command(["--world", "paper", "--pose", "0,0,0", "--lidar-model", "A1M8",
                             "--lidar-profile", str(good)]) == 2
     assert "is a C1M1" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("make", "message"), [
+    (lambda p: p / "missing.toml", "lidar profile: file not found"),
+    (lambda p: p, r"lidar profile: not a regular file \(a directory\)"),
+])
+def test_a_profile_path_that_is_no_file_is_one_line(tmp_path, make, message):
+    with pytest.raises(LidarProfileError, match=message):
+        load_lidar_profile(make(tmp_path))
+
+
+def test_the_scan_mode_is_told_from_the_sample_rate_and_a_capsule_mode_fits_no_quality():
+    sim = Simulation(paper_world(), (-1.0, -0.8, 0.4), seed=2, lidar_mode="Sensitivity")
+    revs = [sim.next_revolution() for _ in range(60)]
+    cal = fit_revolutions(revs, base="A1M8", mode=None)
+    assert cal.mode == "Sensitivity"  # 8000 samples/s: Boost's rate too; the A1M8's typical mode wins
+    assert any("inferred from the sample rate" in n for n in cal.notes)
+    assert math.isnan(cal.values["zero_quality_share"].value) and math.isnan(cal.values["low_quality_share"].value)
+    assert "# zero_quality_share: not determined" in calibration_toml(cal)
+    assert cal.values["beam_offset_mm"].value == pytest.approx(24.0, abs=0.05)
+    assert fit_revolutions(_revolutions(DEFAULT, n=40), mode=None).mode == "Standard"
+
+
+def test_bench_lidar_with_a_bad_profile_exits_2(tmp_path, capsys):
+    from harness.bench.lidar import main
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[lidar]\nbase = \"A1M8\"\nbeam_angle_deg = 90\n", encoding="utf-8")
+    with pytest.raises(SystemExit) as e:
+        main(["--profile", str(bad)])
+    assert e.value.code == 2 and "beam_angle_deg = 90: outside [-45, 45]" in capsys.readouterr().err
