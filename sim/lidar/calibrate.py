@@ -15,8 +15,9 @@ tolerances and what no record can tell without a map. In short:
   -beam_angle + asin(beam_offset / distance) (the model's geometry, exact) by Gauss-Newton;
 - dropouts against geometric zeros: a dropout is the device's (a Markov chain in time, independent from one
   revolution to the next), a geometric zero is the scene's (the same beam direction in the revolutions before
-  and after). Among the samples whose beam direction returned in both neighbouring revolutions the zero share
-  is the dropout rate, and the chance that a zero follows two zeros gives the mean run length;
+  and after, the robot's turn undone where its heading is known). Among the samples whose beam direction
+  returned in both neighbouring revolutions the zero share is the dropout rate, and the chance that a zero
+  follows two zeros gives the mean run length;
 - the quality mix: the share of zeros with quality 0, the share of valid samples with quality 8-14.
 
 Standard errors: the revolutions are cut into `blocks` consecutive blocks, every value is fitted on each, and
@@ -40,7 +41,7 @@ import numpy as np
 from runtime.lidar.integrity import SHORT_RANGE_MM
 
 __all__ = ["Calibration", "FitValue", "CalibrationError", "fit_revolutions", "calibration_toml",
-           "calibrate_command", "encoder_grid", "LIDAR_KEYS"]
+           "calibrate_command", "encoder_grid", "LIDAR_KEYS", "PosedRevolution"]
 
 MIN_ZEROS_FOR_GRID = 10
 """A revolution with fewer zero-distance samples has no grid of its own: it is left out of the fits that need
@@ -140,6 +141,8 @@ class _Rev:
     distance_mm: np.ndarray
     angle_deg: np.ndarray
     grid: tuple[float, float] | None
+    yaw_deg: float = math.nan
+    """The robot's heading at the revolution's end (a record's odometry), CCW degrees; nan where unknown."""
 
 
 def _prepare(revs: Iterable[RevolutionLike], limit: int | None = None) -> list[_Rev]:
@@ -154,7 +157,8 @@ def _prepare(revs: Iterable[RevolutionLike], limit: int | None = None) -> list[_
             continue
         t = np.asarray(r.t_s, float)
         out.append(_Rev(int(d.size), float(t[0]), float(t[-1]), d > 0, np.asarray(r.quality, np.int16), d,
-                        np.asarray(r.angle_deg, np.float32), encoder_grid(r)))
+                        np.asarray(r.angle_deg, np.float32), encoder_grid(r),
+                        math.degrees(float(getattr(r, "yaw_rad", math.nan)))))
     return out
 
 
@@ -206,10 +210,18 @@ def _beam_law(revs: list[_Rev]) -> tuple[float, float]:
 
 
 def _neighbour_valid(r: _Rev, other: _Rev, enc: np.ndarray) -> np.ndarray:
-    """For each encoder angle `enc` of r: did `other` return at the same beam direction (nearest grid sample)?"""
+    """For each encoder angle `enc` of r: did `other` return at the same beam direction (nearest grid sample)?
+
+    Where both headings are known, the robot's turn between the two revolutions is undone: the beam's direction
+    in the room is heading - (encoder - beam angle) (device angles clockwise), so the same direction is at
+    encoder angle enc + (other's heading - r's) in the other revolution."""
     assert other.grid is not None
-    j = np.rint((enc - other.grid[0]) / other.grid[1]).astype(int)
-    ok = (j >= 0) & (j < other.n)
+    turn = (other.yaw_deg - r.yaw_deg + 180.0) % 360.0 - 180.0
+    if math.isfinite(turn):
+        enc = enc + turn
+    # a revolution covers one turn from its start angle: the direction found modulo 360 from there
+    j = np.rint(((enc - other.grid[0]) % 360.0) / other.grid[1]).astype(int)
+    ok = j < other.n
     out = np.zeros(enc.size, bool)
     out[ok] = other.valid[j[ok]]
     return out
@@ -316,6 +328,9 @@ def _mode_by_sample_rate(profile, revs: list[_Rev]):
 def fit_revolutions(revs: Iterable[RevolutionLike], *, base: str = "A1M8", mode: str | None = "Standard",
                     blocks: int = 10, source: str = "", limit: int | None = None) -> Calibration:
     """Fit every parameter on `revs` (complete revolutions in arrival order, one device, one scan mode).
+
+    A revolution with a `yaw_rad` attribute (PosedRevolution: the robot's heading at its end, odometry) has the
+    robot's turn between neighbouring revolutions undone when dropouts are told from geometric zeros.
 
     base/mode: the device profile and scan mode the record was made with (its header): the plausible sample
     counts and the nominal sample rate come from them; mode None: the mode whose sample rate the record's is
@@ -437,11 +452,23 @@ def _lidar_setup(rec) -> dict:
     return {}
 
 
-def _record_revolutions(rec) -> Iterator[RevolutionLike]:
+@dataclass(frozen=True)
+class PosedRevolution:
+    """A revolution's samples with the robot's heading at its end (what a record's decision carries)."""
+
+    angle_deg: np.ndarray
+    distance_mm: np.ndarray
+    quality: np.ndarray
+    t_s: np.ndarray
+    yaw_rad: float
+
+
+def _record_revolutions(rec) -> Iterator[PosedRevolution]:
     from runtime.flight.samples import revolutions
 
     for r in revolutions(rec):
-        yield r.revolution
+        v = r.revolution
+        yield PosedRevolution(v.angle_deg, v.distance_mm, v.quality, v.t_s, float(r.pose[2]))
 
 
 def calibrate_command(argv: list[str]) -> int:

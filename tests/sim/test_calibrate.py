@@ -209,3 +209,23 @@ def test_bench_lidar_with_a_bad_profile_exits_2(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["--profile", str(bad)])
     assert e.value.code == 2 and "beam_angle_deg = 90: outside [-45, 45]" in capsys.readouterr().err
+
+
+def test_a_fast_turn_is_undone_where_the_heading_is_known():
+    """In a corridor (9% geometric zeros) turning at 1.5 rad/s the scene turns 13 deg between revolutions: with
+    the headings (a record's odometry) the dropouts still come back within the tolerances (without: 0.342)."""
+    from sim.lidar.calibrate import PosedRevolution
+    from sim.world.world import Cylinder, World
+
+    opts = LidarOptions(**{k: v for k, v in NONDEFAULT.items() if not k.startswith("beam_")})
+    sim = Simulation(World(30.0, 3.0, cylinders=(Cylinder(1.0, 0.8, 0.2),)), (0.0, 0.0, 0.3), seed=2,
+                     lidar_options=opts)
+    sim.set_command(0.0, 1.5)
+    revs = []
+    for _ in range(REVOLUTIONS):
+        r = sim.next_revolution()
+        revs.append(PosedRevolution(r.angle_deg, r.distance_mm, r.quality, r.t_s, sim.pose[2]))
+    cal = fit_revolutions(revs)
+    assert cal.values["geometric_zero_share"].value > 0.05
+    assert cal.values["dropout_rate"].value == pytest.approx(0.30, abs=TOLERANCE["dropout_rate"][0])
+    assert cal.values["dropout_run_samples"].value == pytest.approx(8.0, rel=TOLERANCE["dropout_run_samples"][1])
