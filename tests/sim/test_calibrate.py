@@ -229,3 +229,62 @@ def test_a_fast_turn_is_undone_where_the_heading_is_known():
     assert cal.values["geometric_zero_share"].value > 0.05
     assert cal.values["dropout_rate"].value == pytest.approx(0.30, abs=TOLERANCE["dropout_rate"][0])
     assert cal.values["dropout_run_samples"].value == pytest.approx(8.0, rel=TOLERANCE["dropout_run_samples"][1])
+
+
+def _record_of(revs, path, *, setup: dict | None, config_lidar: dict):
+    """A flight record (runtime/flight/recorder.py McapRecorder, as the daemon writes it) of these revolutions."""
+    import time
+
+    import numpy as np
+
+    from runtime.contract import PolicyContract
+    from runtime.flight.recorder import McapRecorder
+    from runtime.observation import build_observation
+    from runtime.telemetry import DecisionFrame
+
+    contract = PolicyContract()
+    rec = McapRecorder(path, {"model": {"name": "test"}, "contract": contract.to_metadata(),
+                              "config": {"lidar": config_lidar}})
+    if setup is not None:
+        rec.lidar_setup(setup)
+    for i, r in enumerate(revs):
+        pose = (0.0, 0.0, 0.01 * i)
+        obs = build_observation(r.angle_deg, r.distance_mm, r.quality, pose, (2.0, 0.0), contract.observation)
+        rec.decision(DecisionFrame(
+            i=i, t_s=r.t_complete_s, seq=i, generation=1, revolution=r, new_scan=None, obs=obs,
+            n_bins=contract.observation.n_bins, pose=pose, goal_xy=(2.0, 0.0), action=2,
+            q=np.zeros(contract.actions.n, np.float32), proposed=(0.3, 0.0), command=(0.3, 0.0), stop=None,
+            latency_ms=1.0, stages_ms={}, t_written_s=r.t_complete_s))
+        time.sleep(0.002)  # the recorder's writer thread keeps up (its queue drops rather than wait)
+    rec.close()
+    assert rec.error is None and rec.stats()["decisions_dropped"] == 0
+
+
+def test_calibrate_reads_the_device_from_the_record_and_fits_a_cut_one_to_its_end(nondefault_revs, tmp_path,
+                                                                                  capsys):
+    path = tmp_path / "run.mcap"
+    _record_of(nondefault_revs[:150], path, setup={"model": "A1M8", "mode": "Standard"}, config_lidar={"model": ""})
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+    out = tmp_path / "p.toml"
+    assert calibrate_command([str(cut), "--out", str(out)]) == 0, capsys.readouterr().err
+    printed = capsys.readouterr().out
+    assert "calibrated A1M8 (Standard)" in printed and "the record is cut" in printed
+    profile, options = load_lidar_profile(out)
+    assert profile.beam_offset_m * 1000 == pytest.approx(30.0, abs=0.1)
+    assert options.scan_rate_hz == pytest.approx(6.5, abs=0.02)
+    n = int(next(line for line in out.read_text().splitlines() if line.startswith("revolutions =")).split("=")[1])
+    assert 60 < n < 150
+
+
+@pytest.mark.parametrize(("setup", "config", "contract", "want"), [
+    ({"model": "A2M8", "mode": "Boost"}, {"model": "A1M8", "mode": "Standard"}, "A1M8", ("A2M8", "Boost")),
+    ({}, {"model": "A1M8", "mode": "Express"}, "C1M1", ("A1M8", "Express")),
+    ({}, {"model": "", "mode": ""}, "S2M1", ("S2M1", None)),
+    ({}, {}, "", ("A1M8", None)),
+])
+def test_the_records_device_first_from_what_the_device_said(setup, config, contract, want):
+    from sim.lidar.calibrate import record_device
+
+    assert record_device({"config": {"lidar": config}}, setup, contract) == want
