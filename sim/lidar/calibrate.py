@@ -440,7 +440,7 @@ def record_device(header: dict, lidar_setup: dict, contract_lidar_model: str) ->
 
 def _lidar_setup(rec) -> dict:
     """The first "lidar_setup" metadata record met while reading the record (values are JSON text)."""
-    for name, values in getattr(rec, "metadata", ()):
+    for name, values in rec.metadata:
         if name == "lidar_setup":
             out = {}
             for k, v in values.items():
@@ -499,7 +499,7 @@ def calibrate_command(argv: list[str]) -> int:
             prepared = _prepare(_record_revolutions(rec), args.max_revolutions)
             base, mode = record_device(rec.header, _lidar_setup(rec), contract_model)
             cal = _fit_prepared(prepared, args.base or base, args.mode or mode, args.blocks, Path(args.record).name)
-            cut = rec.cut_reason if getattr(rec, "truncated_at_offset", None) is not None else None
+            cut = rec.cut_reason if rec.truncated_at_offset is not None else None
     except RecordError as e:
         return _fail(str(e))
     except (CalibrationError, ValueError) as e:  # ValueError: an unknown --base or --mode
