@@ -18,6 +18,11 @@ Capsule formats, breaks: their decoders check each frame's checksum and sync nib
 themselves, marking where (`DecodedFrames.breaks`). A checksum or sync break leaves a gap in the revolution
 in progress: it is refused at once (`BAD_CHECKSUM`, `RESYNC`) and the next revolution starts at the next
 start flag; a new-scan break (the device restarted its scan) drops the revolution in progress silently.
+
+Decision windows (`set_window`, runtime/lidar/assembly.py): the windows a block closes come with its
+revolutions (`Fed.windows`). A block whose frames went bad, or whose revolution in progress is refused at a
+break, keeps none of them (their samples include that revolution's); during the hold-off they are refused
+with the revolutions.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from runtime.config import LidarSettings
-from runtime.lidar.assembly import CORRUPT, Assembler, Completed
+from runtime.lidar.assembly import CORRUPT, WINDOW_REFUSED, Assembler, Completed
 from runtime.lidar.frames import (
     BREAK_CHECKSUM,
     BREAK_NEW_SCAN,
@@ -36,6 +41,7 @@ from runtime.lidar.frames import (
 )
 from runtime.lidar.integrity import IntegrityRules
 from runtime.lidar.setup import LidarSetup, assumed_setup, stream_settings
+from runtime.lidar.window import FovWindow
 
 __all__ = ["ScanStream", "Fed", "BAD_CHECKSUM", "RESYNC"]
 
@@ -55,6 +61,8 @@ class Fed:
     bad: str | None = None
     used: int = 0
     """Frames of the block that were assembled (all of its whole frames, or those before the bad one)."""
+    windows: tuple[Completed, ...] = ()
+    """The decision windows the block closed, in order (window mode only)."""
 
 
 class ScanStream:
@@ -71,7 +79,14 @@ class ScanStream:
         self.bad_frames = 0
         """Frames the format's own checks refused (capsule checksums), over the stream's life."""
         self.setup: LidarSetup | None = None
+        self.window: FovWindow | None = None
         self.configure(setup or assumed_setup(settings), decoder or LegacyScanDecoder())
+
+    def set_window(self, window: FovWindow | None) -> None:
+        """Close decision windows of `window` from now on (None: revolutions only); drops the revolution in
+        progress. Kept across a change of setup."""
+        self.window = window
+        self.assembler.set_window(window)
 
     def configure(self, setup: LidarSetup, decoder: FrameDecoder) -> None:
         """A scan of `setup`'s mode starts: its decoder, its bounds and checks, nothing in progress (the hold-off
@@ -82,7 +97,7 @@ class ScanStream:
             self.settings = stream_settings(self.base_settings, setup)
             rules = IntegrityRules.for_format(setup.profile, setup.answer_type, self.settings,
                                               setup.mode.max_distance_m)
-            self.assembler = Assembler(self.settings, rules)
+            self.assembler = Assembler(self.settings, rules, self.window)
         self.assembler.reset()
 
     def restart(self, decoder: FrameDecoder) -> None:
@@ -102,14 +117,27 @@ class ScanStream:
         self.bad_frames += dec.bad_frames
         k = dec.first_bad
         done = self._assemble(dec, k, t)  # also with no sample: a block may hold only a break
+        windows = self._take_windows()
         if k < len(dec):  # the block's own revolutions are refused, then the next N
             self.assembler.reset()
             self.holdoff = self.settings.bad_frame_holdoff_revolutions
             why = f"frame {k} of a {len(dec)}-frame block: {dec.bad_reason}"
-            return Fed([self._refuse(c) for c in done], why, k)
+            return Fed([self._refuse(c) for c in done], why, k, tuple(_unused(w, why) for w in windows))
+        if windows and (self.holdoff or any(c.kind in _BREAK_KINDS.values() for c in done)):
+            why = "within the hold-off of a bad frame" if self.holdoff else "the revolution in progress had a gap"
+            windows = [_unused(w, why) for w in windows]
         if self.holdoff:
             done = [self._held(c) for c in done]
-        return Fed(done, None, k)
+            if any(c.held_off for c in done):  # the window in progress began in a revolution refused here
+                self.assembler.forget_window()
+        return Fed(done, None, k, tuple(windows))
+
+    def _take_windows(self) -> list[Completed]:
+        asm = self.assembler
+        if not asm.windows:
+            return []
+        windows, asm.windows = asm.windows, []
+        return windows
 
     def _assemble(self, dec: DecodedFrames, k: int, t: float) -> list[Completed]:
         """Samples [0, k) into the assembler, split at the format's breaks (a break at k, the block's end, is
@@ -155,3 +183,10 @@ class ScanStream:
         n = self.settings.bad_frame_holdoff_revolutions
         return Completed(None, f"within {n} revolutions of a frame that failed its check bits", CORRUPT,
                          held_off=True)
+
+
+def _unused(window: Completed, why: str) -> Completed:
+    """A window not decided on for what its block held (its own verdict kept when it had one)."""
+    if window.revolution is None:
+        return window
+    return Completed(None, why, WINDOW_REFUSED)
