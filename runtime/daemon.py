@@ -59,6 +59,7 @@ from runtime.flight.recorder import McapRecorder
 from runtime.flight.recorder import open_record as open_flight_record
 from runtime.latency import LatencyHistogram
 from runtime.lidar.reader import LidarReader
+from runtime.lidar.window import FovWindow
 from runtime.observation import build_observation
 from runtime.policy import NonFiniteOutput, PolicyLike
 from runtime.realtime import GcControl, config_realtime_process
@@ -84,6 +85,10 @@ GOAL_ODOMETRY_MARGIN = 0.75
 """Without a configured goal radius the daemon aims for this fraction of the model's trained radius: the
 goal is judged by where the robot truly is, and the daemon only knows odometry (a few cm off after metres)."""
 WARM_UP_DECISIONS = 5
+DECISION_THREADS = ("reader", "loop")
+"""Where the decision runs (Daemon `decision_thread`; docs/runtime.md "Latency"): "reader" decides in the lidar
+reader's thread the moment it publishes a revolution (no thread to wake); "loop" is the old design, the
+control loop woken by an event the reader sets."""
 MAX_WAIT_S = 0.05
 """Longest sleep of the loop between events: how soon a base fault or a stop request is noticed."""
 STOP_PROBE_TIMEOUT_S = 0.15
@@ -179,7 +184,10 @@ class Daemon:
         clock: Callable[[], float] = time.monotonic,
         lidar_stopper: Callable[[LidarSettings, float], bool] = stop_lidar_motor,
         sinks: Iterable[Sink] = (),
+        decision_thread: str = "reader",
     ):
+        if decision_thread not in DECISION_THREADS:
+            raise ValueError(f"decision_thread must be one of {DECISION_THREADS}, got {decision_thread!r}")
         body = body_from_settings(config.base)
         narrow_corridor_m = config.supervisor.robot_radius_m
         if narrow_corridor_m < body.radius_m - 1e-9:  # the corridor is never narrower than the body it guards
@@ -196,6 +204,16 @@ class Daemon:
         self._lidar_motor_stopped: bool | None = None
         """Whether the motor was stopped here on exit (None: left to the reader)."""
         self._clock = clock
+        self.decision_thread = decision_thread
+        """Where decisions run: "reader" (in the lidar reader's thread, as it publishes) or "loop" (this loop's
+        thread, woken by the reader: the old design, kept for the side-by-side benchmark)."""
+        self._decide_lock = threading.Lock()
+        """The supervisor's, the base command's and the counters' one guard: held by a decision (either thread)
+        and by a watch pass of the loop, so the two never interleave."""
+        self._live = False
+        """Decisions may be made (set once start-up is done, cleared before the exit's stop goes out)."""
+        self._decide_error: BaseException | None = None
+        """An unexpected error of a decision made in the reader's thread, raised again in the loop (exit 1)."""
         self._t_start = clock()
         self._age_at_start = process_age_s()
         self._wake = threading.Event()
@@ -236,6 +254,12 @@ class Daemon:
         self.latency = LatencyHistogram()
         """Decision latencies (ms): a fixed histogram, not a list (bounded memory in a long run)."""
         self._stages = {k: LatencyHistogram() for k in STAGES}
+        self._fov: FovWindow | None = None
+        """The field of view as device angles (runtime/lidar/window.py), for the data age (and, for a "fov"
+        contract, the reader's decision window); set when the daemon goes live."""
+        self.data_age_ms = LatencyHistogram()
+        """Age of the oldest field-of-view sample at each command written (ms), and as revolutions."""
+        self.data_age_revolutions = LatencyHistogram()
         self._policy_fault_logged = False
         """A policy fault is logged once per episode (until a finite output), counted every time."""
         self.faults: Counter[str] = Counter()
@@ -369,6 +393,25 @@ class Daemon:
                  else f"model {info.get('model')} firmware {info.get('firmware')}")
         log.info("up: lidar %s, base firmware %s; %d goal(s), budget %.0f ms", lidar,
                  self.base.state().firmware, len(cfg.goals), cfg.supervisor.latency_budget_ms)
+        self._go_live()
+
+    def _go_live(self) -> None:
+        """Start deciding: in the reader's thread (its publish hook) or, for a reader without one (a test's
+        double) or decision_thread "loop", in the loop's."""
+        profile = getattr(self._setup, "profile", None)
+        self._fov = FovWindow.for_spec(self.contract.observation, self.cfg.lidar.mount_yaw_deg, profile=profile)
+        if getattr(self.contract, "decision_window", "revolution") == "fov":
+            self.reader.set_decision_window(self._fov)
+            log.info("deciding on field-of-view windows: closed at device angle %.1f (oldest sample ~%.2f "
+                     "revolution)", self._fov.close_at_deg, self._fov.age_fraction_of_oldest())
+        if self.decision_thread == "reader":
+            hook = getattr(self.reader, "set_on_publish", None)
+            if hook is None:
+                self.decision_thread = "loop"
+            else:
+                hook(self._on_publish)
+        with self._decide_lock:
+            self._live = True
 
     def _judge_setup(self, *, startup: bool) -> None:
         """A new setup from the reader (the device identified, or another after a reconnect): its blind floor,
@@ -410,28 +453,58 @@ class Daemon:
 
     # -- the loop ----------------------------------------------------------------------------------
     def _loop(self) -> None:
-        while self._stop_request is None:
-            wait = self.step()
-            if wait is not None:
-                self._wake.wait(wait)
-                self._wake.clear()
+        try:
+            while self._stop_request is None:
+                wait = self.step()
+                if wait is not None:
+                    self._wake.wait(wait)
+                    self._wake.clear()
+            if self._decide_error is not None:  # the reader's thread's decision failed: exit 1, as in this one
+                raise self._decide_error
+        finally:
+            with self._decide_lock:  # no decision after this one: the exit's stop is the last command
+                self._live = False
         self.exit_reason = self.exit_reason or self._stop_request
 
+    def _on_publish(self, upd) -> None:
+        """The reader's thread, a revolution just published: decide on it here and now (decision_thread
+        "reader"); the loop is woken only for a stop request (max_decisions, exit_on_goal, an error) or while
+        the daemon is not deciding (start-up, exit)."""
+        wake = True
+        with self._decide_lock:
+            if self._live and self._stop_request is None and upd.seq != self._last_seq:
+                try:
+                    self._decide_new(upd)
+                except Exception as e:  # a bug of the decision path: the loop raises it (exit 1), not the reader
+                    self._decide_error = e
+                    self.request_stop(f"error: {type(e).__name__}: {e}")
+                wake = self._stop_request is not None
+        if wake:
+            self._wake.set()
+
     def step(self) -> float | None:
-        """One pass of the loop: decide on a new revolution, or else have the supervisor watch the devices
-        (a stop it calls for is sent at once). Returns how long to sleep before the next pass, None after a
-        decision (the next pass at once)."""
+        """One pass of the loop: decide on a new revolution (one the reader's thread has not decided on), or
+        else have the supervisor watch the devices (a stop it calls for is sent at once). Returns how long to
+        sleep before the next pass, None after a decision (the next pass at once)."""
+        with self._decide_lock:
+            return self._step()
+
+    def _decide_new(self, upd) -> None:
+        """Lock held. Decide on a revolution not decided on yet; then the exit conditions and the idle GC."""
+        self._last_seq = upd.seq
+        self._decide(upd)
+        if self.cfg.max_decisions and self.decisions >= self.cfg.max_decisions:
+            self.request_stop(f"max_decisions: {self.cfg.max_decisions} decisions made")
+        elif self.cfg.exit_on_goal and self.goals is not None and self.goals.done:
+            self.request_stop("exit_on_goal: last goal reached")
+        self.gc.idle()
+
+    def _step(self) -> float | None:
         reader, base, sup = self.reader, self.base, self.supervisor
         upd = reader.latest
         now = self._clock()
         if upd is not None and upd.seq != self._last_seq:
-            self._last_seq = upd.seq
-            self._decide(upd)
-            if self.cfg.max_decisions and self.decisions >= self.cfg.max_decisions:
-                self.request_stop(f"max_decisions: {self.cfg.max_decisions} decisions made")
-            elif self.cfg.exit_on_goal and self.goals is not None and self.goals.done:
-                self.request_stop("exit_on_goal: last goal reached")
-            self.gc.idle()
+            self._decide_new(upd)
             return None
         base_state = base.state()
         self._track_base(base_state)
@@ -509,6 +582,7 @@ class Daemon:
                 self._cpu_at_first_command = _cpu_s()
             if sup.record_latency(latency_ms):
                 self.faults["latency_overrun"] += 1
+            self._note_data_age(rev, t_written)
         else:
             self.unsent += 1
         if self.sinks:
@@ -725,8 +799,21 @@ class Daemon:
             "sinks": [{"kind": type(k).__name__, **_sink_stats(k)} for k in self.sinks if k is not self.recorder],
         }
 
+    def _note_data_age(self, rev, t_written: float) -> None:
+        """The age of the oldest sample in the field of view when the command went out."""
+        fov = self._fov
+        if fov is None or not len(rev):
+            return
+        age_ms = fov.data_age_ms(rev.t_s[fov.contains(rev.angle_deg)], t_written)
+        if math.isfinite(age_ms):
+            self.data_age_ms.add(age_ms)
+            self.data_age_revolutions.add(age_ms / (1000.0 * self.reader.revolution_period_s))
+
     def _lidar_stats(self) -> dict[str, Any] | None:
         stats = None if self.reader is None else self.reader.stats()
+        if stats is not None:
+            stats = {**stats, "data_age_ms": self.data_age_ms.summary(),
+                     "data_age_revolutions": self.data_age_revolutions.summary()}
         if stats is not None and self._setup is not None:
             stats = {**stats, "differences": self.lidar_differences, "mismatch": self._mismatch}
         if self._lidar_motor_stopped is not None:  # stopped here, not by the reader

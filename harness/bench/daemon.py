@@ -17,6 +17,13 @@ child of this module: what the export buys. The network is the paper's 183-124-1
 weights and a bias that always picks action 0, so the robot drives 0.2 m circles in free space and every
 decision is a real motion command.
 
+Designs (`--design`, issue 17): "new" decides in the lidar reader's thread as it publishes a revolution
+(the daemon's default, decision_thread "reader"); "old" wakes the control loop's thread for it (decision_thread
+"loop"), started as a child of this module. "both" runs them alternately, `--rounds` times each, in the same
+run, so a loaded machine loads both alike. `--load` starts two busy processes (one per core of a two-core
+machine) for the whole run: the tail under load. Each row also gives the GC collections per hour of the
+decision path (runtime/realtime.py GcControl) and the age of the field of view's oldest sample at decision.
+
 `--speed K` runs the emulators K times faster than real time to shorten the wall time: latencies stay
 per-decision measurements, but the daemon then does K times the work per second, so its CPU share is
 reported for K x A1 rate (divide by K for an estimate at real rate). The defaults (2,000 decisions at
@@ -110,21 +117,74 @@ def _torch_child(argv: list[str]) -> int:
     return execute_run(cfg, TorchPolicy(net, contract, ckpt))
 
 
+def _design_child(argv: list[str]) -> int:
+    """`python -m harness.bench.daemon --design-child THREAD CMD ARGS...`: `lidarpilot CMD ARGS...`, where a
+    `run` gets the daemon's decision_thread THREAD ("reader" or "loop"); any other command is the CLI's own (so
+    this stands for the console script in harness/closed_loop.py too)."""
+    from runtime import daemon as daemon_mod
+    from runtime.cli import main as cli_main
+    from runtime.cli import run_command
+
+    thread, rest = argv[0], argv[1:]
+    if not rest or rest[0] != "run":
+        return cli_main(rest)
+    run_argv = rest[1:]
+
+    class _Daemon(daemon_mod.Daemon):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, decision_thread=thread, **kwargs)
+
+    daemon_mod.Daemon = _Daemon  # execute_run builds its Daemon from the module
+    return run_command(run_argv)
+
+
+DESIGN_THREADS = {"new": "reader", "old": "loop"}
+
+
+def design_cmd(design: str) -> list[str]:
+    """The command that stands for the `lidarpilot` console script with the daemon of `design`."""
+    return [sys.executable, "-m", "harness.bench.daemon", "--design-child", DESIGN_THREADS[design]]
+
+
+def with_decision_window(model: Path, window: str, out: Path) -> Path:
+    """A copy of an ONNX model whose contract says decision_window `window` (the weights unchanged: what
+    the window changes is when the daemon decides and on which samples, not the observation's layout)."""
+    import onnx
+
+    m = onnx.load(str(model))
+    for prop in m.metadata_props:
+        if prop.key == "lidarpilot.decision_window":
+            prop.value = window
+            break
+    else:
+        m.metadata_props.add(key="lidarpilot.decision_window", value=window)
+    onnx.save(m, str(out))
+    return out
+
+
+def busy_load(n: int = 2) -> list[subprocess.Popen]:
+    """n processes that spin a core each until terminated (the --load option)."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
 def run_backend(backend: str, model: Path, work: Path, *, decisions: int, speed: float, seed: int,
-                timeout_s: float) -> dict:
+                timeout_s: float, design: str = "new", tag: str = "") -> dict:
     lp = lidarpilot_cmd()
     emu = subprocess.Popen(
         lp + ["emulate", "--world", "paper", f"--pose={START_POSE}", "--seed", str(seed), "--speed", f"{speed:g}"],
         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
     )
-    report = work / f"report-{backend}.json"
-    err_path = work / f"daemon-{backend}.log"
+    name = f"{backend}-{design}{tag}"
+    report = work / f"report-{name}.json"
+    err_path = work / f"daemon-{name}.log"
     try:
         paths = json.loads(read_first_line(emu, 60.0))
         run_args = ["--model", str(model), "--lidar", paths["lidar"], "--base", f"kobuki:{paths['base']}",
                     "--goal", "3,0", "--max-decisions", str(decisions), "--report", str(report)]
-        if backend == "onnx":
+        if backend == "onnx" and design == "new":
             cmd = lp + ["run", *run_args]
+        elif backend == "onnx":
+            cmd = design_cmd(design) + ["run", *run_args]
         else:
             cmd = [sys.executable, "-m", "harness.bench.daemon", "--torch-child", str(model), *run_args]
         with open(err_path, "w") as err:
@@ -141,8 +201,16 @@ def run_backend(backend: str, model: Path, work: Path, *, decisions: int, speed:
         raise RuntimeError(f"{backend}: the daemon wrote no report (exit {proc.returncode}); see {err_path}")
     rep = json.loads(report.read_text())
     first = rep.get("first_command_monotonic_s")
+    lidar = rep.get("lidar") or {}
+    loop_wall_s = rep["loop"]["wall_s"]
     return {
         "backend": backend,
+        "design": design,
+        "gc_collections": rep.get("gc_collections"),
+        "gc_collections_per_hour": round(rep.get("gc_collections", 0) * 3600 / loop_wall_s) if loop_wall_s else None,
+        "data_age_ms": lidar.get("data_age_ms"),
+        "data_age_revolutions": lidar.get("data_age_revolutions"),
+        "decision_window": lidar.get("decision_window"),
         "exit_code": proc.returncode,
         "decisions": rep["decisions"],
         "latency_ms": rep["latency_ms"],
@@ -159,49 +227,99 @@ def run_backend(backend: str, model: Path, work: Path, *, decisions: int, speed:
     }
 
 
+def _runs(backends: list[str], designs: list[str], rounds: int) -> list[tuple[str, str, str]]:
+    """(backend, design, tag) in the order run: the designs alternate within each round (torch: "new" only)."""
+    runs = []
+    for k in range(rounds):
+        tag = f"-{k + 1}" if rounds > 1 else ""
+        for b in backends:
+            for d in designs if b == "onnx" else ["new/revolution"]:
+                runs.append((b, d, tag))
+    return runs
+
+
+def _ms(summary: dict | None, key: str) -> str:
+    v = None if not summary else summary.get(key)
+    return "-" if v is None else f"{v:.3f}"
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] == "--torch-child":
         return _torch_child(argv[1:])
+    if argv and argv[0] == "--design-child":
+        return _design_child(argv[1:])
     ap = argparse.ArgumentParser(prog="lidarpilot bench daemon", description=__doc__.splitlines()[0])
     ap.add_argument("--decisions", type=int, default=2000, help="decisions per backend (default 2000)")
     ap.add_argument("--speed", type=float, default=1.0, help="emulator speed K (default 1: A1M8 rate)")
     ap.add_argument("--backend", choices=("onnx", "torch", "both"), default="both")
+    ap.add_argument("--design", choices=("new", "old", "both"), default="new",
+                    help="new: decide in the reader's thread; old: wake the loop's thread; both: alternately")
+    ap.add_argument("--rounds", type=int, default=1, help="runs of each design, alternating (default 1)")
+    ap.add_argument("--window", choices=("revolution", "fov", "both"), default="revolution",
+                    help="the model contract's decision_window (both: each design with each, alternating)")
+    ap.add_argument("--load", action="store_true", help="two busy processes spin the cores for the whole run")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--keep", metavar="DIR", help="keep models, reports and logs in DIR")
     args = ap.parse_args(argv)
-    if args.decisions < 1 or not args.speed > 0:
-        ap.error("--decisions must be >= 1 and --speed > 0")
+    if args.decisions < 1 or not args.speed > 0 or args.rounds < 1:
+        ap.error("--decisions and --rounds must be >= 1 and --speed > 0")
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="lidarpilot-bench-daemon-"))
     work.mkdir(parents=True, exist_ok=True)
     onnx_path, pt_path = _make_models(work, args.seed)
+    fov_path = with_decision_window(onnx_path, "fov", work / "bench-fov.onnx")
     backends = ["onnx", "torch"] if args.backend == "both" else [args.backend]
+    designs = ["new", "old"] if args.design == "both" else [args.design]
+    windows = ["revolution", "fov"] if args.window == "both" else [args.window]
+    designs = [f"{d}/{w}" for d in designs for w in windows]
     # the daemon makes about 8 decisions per emulated second; allow 3x that plus start-up
     timeout_s = 60.0 + 3.0 * args.decisions / (8.0 * args.speed)
     rows = []
-    for b in backends:
-        if not args.json:
-            print(f"running {b}: {args.decisions} decisions at {args.speed:g}x A1M8 rate ...", flush=True)
-        rows.append(run_backend(b, onnx_path if b == "onnx" else pt_path, work, decisions=args.decisions,
-                                speed=args.speed, seed=args.seed, timeout_s=timeout_s))
+    load = busy_load() if args.load else []
+    try:
+        for b, d, tag in _runs(backends, designs, args.rounds):
+            if not args.json:
+                print(f"running {b} ({d} design{tag}): {args.decisions} decisions at {args.speed:g}x A1M8 rate"
+                      f"{', 2 busy processes' if load else ''} ...", flush=True)
+            design, window = d.split("/")
+            model = pt_path if b != "onnx" else fov_path if window == "fov" else onnx_path
+            rows.append(run_backend(b, model, work, decisions=args.decisions, speed=args.speed, seed=args.seed,
+                                    timeout_s=timeout_s, design=design, tag=f"-{window}{tag}"))
+    finally:
+        for proc in load:
+            terminate(proc)
     ok = all(r["exit_code"] == 0 and r["decisions"] >= args.decisions for r in rows)
     if args.json:
-        print(json.dumps({"speed": args.speed, "rows": rows, "targets": TARGETS, "ok": ok}, sort_keys=True))
+        print(json.dumps({"speed": args.speed, "load": args.load, "rows": rows, "targets": TARGETS, "ok": ok},
+                         sort_keys=True))
         return 0 if ok else 1
     rate = "A1M8 rate" if args.speed == 1 else f"{args.speed:g}x A1M8 rate (CPU share is for that rate)"
-    print(f"\ndaemon vs emulators, paper world, {rate}; decision latency = completing sample -> command written")
-    print(f"{'backend':8} {'decisions':>9} {'p50 ms':>7} {'p99 ms':>7} {'max ms':>7} {'CPU/core':>9} {'RSS MB':>7}"
-          f" {'start s':>8} {'overruns':>8}")
+    print(f"\ndaemon vs emulators, paper world, {rate}{', 2 busy processes' if load else ''}; "
+          "decision latency = completing sample -> command written")
+    cols = [("backend", 8, lambda r: r["backend"]), ("design", 7, lambda r: r["design"]),
+            ("window", 10, lambda r: r["decision_window"] or "-"), ("decisions", 9, lambda r: r["decisions"]),
+            ("p50 ms", 7, lambda r: _ms(r["latency_ms"], "p50")), ("p99 ms", 7, lambda r: _ms(r["latency_ms"], "p99")),
+            ("max ms", 7, lambda r: _ms(r["latency_ms"], "max")),
+            ("CPU/core", 8, lambda r: f"{r['loop_cpu_share']:.1%}"),
+            ("RSS MB", 6, lambda r: r["peak_rss_mb"]), ("start s", 7, lambda r: r["startup_s"]),
+            ("overruns", 8, lambda r: r["budget_overruns"]), ("gc/h", 5, lambda r: r["gc_collections_per_hour"]),
+            ("age p50 ms", 10, lambda r: _ms(r["data_age_ms"], "p50")),
+            ("age p99 ms", 10, lambda r: _ms(r["data_age_ms"], "p99")),
+            ("age p50 rev", 11, lambda r: _ms(r["data_age_revolutions"], "p50")),
+            ("age p99 rev", 11, lambda r: _ms(r["data_age_revolutions"], "p99"))]
+    print(" ".join(f"{name:>{w}}" for name, w, _ in cols))
     for r in rows:
-        lat = r["latency_ms"]
-        print(f"{r['backend']:8} {r['decisions']:>9} {lat['p50']:>7.3f} {lat['p99']:>7.3f} {lat['max']:>7.2f}"
-              f" {r['loop_cpu_share']:>8.1%} {r['peak_rss_mb']:>7.1f} {r['startup_s']:>8.2f} {r['budget_overruns']:>8}")
+        print(" ".join(f"{str(get(r)):>{w}}" for _, w, get in cols))
+    print("stages p50/p99 ms: " + "; ".join(
+        f"{r['design']}/{r['decision_window']}{'/' + r['backend'] if r['backend'] != 'onnx' else ''}: " + ", ".join(
+            f"{k} {_ms(v, 'p50')}/{_ms(v, 'p99')}" for k, v in (r["latency_breakdown_ms"] or {}).items())
+        for r in rows))
     print(f"targets: p99 < {TARGETS['p99_ms']:g} ms, CPU < {TARGETS['cpu_share']:.0%} of one core, "
           f"RSS < {TARGETS['rss_mb']:g} MB")
     for r in rows:
         if r["exit_code"] != 0:
-            print(f"{r['backend']}: daemon exited {r['exit_code']} (logs in {work})")
+            print(f"{r['backend']} ({r['design']}): daemon exited {r['exit_code']} (logs in {work})")
     return 0 if ok else 1
 
 

@@ -9,18 +9,27 @@ goals reached by the true pose, collisions, stops by reason, and for the drill w
 about the fault (time to zero, time to drive again).
 
 At the default speed 1 (real time, as on the robot) 2,000 decisions take about 4.5 minutes per run.
+
+Issue 17: `--design new|old|both` (the daemon deciding in the lidar reader's thread, or the old one waking the
+loop's thread: harness/bench/daemon.py), `--window revolution|fov|both` (the model's contract decision_window;
+fov: a copy of the model whose contract says so), each combination run in turn in the same invocation, and
+`--load` (two busy processes for the whole invocation). Each run also prints the age of the field of view's
+oldest sample at decision (the report's lidar.data_age_ms and data_age_revolutions) and the windows counted.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import tempfile
 import time
 from pathlib import Path
 
-from harness.closed_loop import run_closed_loop
+from harness import closed_loop
+from harness.bench.daemon import busy_load, design_cmd, with_decision_window
+from harness.closed_loop import run_closed_loop, terminate
 from harness.drills import check_drill, drill_spec
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -30,16 +39,38 @@ TOUR = [(1.3, 1.3), (-1.3, 1.3), (1.3, -1.3), (-1.3, -1.3)]
 """The demo's goals, visited again and again (world frame)."""
 
 
-def _one(model: Path, decisions: int, speed: float, fault: str | None, work: Path) -> dict:
+@contextlib.contextmanager
+def _design(design: str):
+    """The closed loop's `lidarpilot` commands as the daemon of `design` ("new": the console script)."""
+    if design == "new":
+        yield
+        return
+    saved = closed_loop.lidarpilot_cmd
+    closed_loop.lidarpilot_cmd = lambda: design_cmd(design)
+    try:
+        yield
+    finally:
+        closed_loop.lidarpilot_cmd = saved
+
+
+def _one(model: Path, decisions: int, speed: float, fault: str | None, work: Path, design: str = "new") -> dict:
     rate_hz = 8.0  # A1M8 default scan rate, for the wall-time limit only
     limit_s = decisions / rate_hz / speed * 1.5 + 60
     goals = TOUR * max(1, decisions // 40)
     t0 = time.monotonic()
-    res = run_closed_loop(model, goals, start_pose=START_POSE, seed=3, speed=speed,
-                          faults=[fault] if fault else [], timeout_s=limit_s, workdir=work,
-                          daemon_args=["--max-decisions", str(decisions)], exit_on_goal=False)
+    with _design(design):
+        res = run_closed_loop(model, goals, start_pose=START_POSE, seed=3, speed=speed,
+                              faults=[fault] if fault else [], timeout_s=limit_s, workdir=work,
+                              daemon_args=["--max-decisions", str(decisions)], exit_on_goal=False)
     rep = res.report
+    lidar = rep.get("lidar") or {}
     out = {
+        "design": design,
+        "decision_window": lidar.get("decision_window"),
+        "data_age_ms": lidar.get("data_age_ms"),
+        "data_age_revolutions": lidar.get("data_age_revolutions"),
+        "windows": lidar.get("windows"),
+        "gc_collections": rep.get("gc_collections"),
         "fault": fault,
         "wall_s": round(time.monotonic() - t0, 1),
         "daemon_rc": res.daemon_rc,
@@ -81,6 +112,11 @@ def _fmt(r: dict) -> list[str]:
         f"collisions {r['collisions']}",
         f"  stops by reason  {json.dumps(r['stops_by_reason'])}",
     ]
+    age, rev = r.get("data_age_ms") or {}, r.get("data_age_revolutions") or {}
+    if age.get("n"):
+        lines.append(f"  data age         p50 {age['p50']:.1f} ms ({rev.get('p50', nan):.3f} rev)  "
+                     f"p99 {age['p99']:.1f} ms ({rev.get('p99', nan):.3f} rev); "
+                     f"windows {json.dumps(r.get('windows') or {})}")
     if r.get("faults_by_kind"):
         lines.append(f"  faults by kind   {json.dumps(r['faults_by_kind'])}")
     if "drill" in r:
@@ -103,6 +139,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="the drill's fault (default: lidar-hangup for 2 s, a third of the way in)")
     ap.add_argument("--no-fault-run", action="store_true", help="only the clean run")
     ap.add_argument("--json", help="write both runs' numbers here")
+    ap.add_argument("--design", choices=("new", "old", "both"), default="new",
+                    help="new: decide in the reader's thread; old: wake the loop's thread; both: one after the other")
+    ap.add_argument("--window", choices=("revolution", "fov", "both"), default="revolution",
+                    help="the model contract's decision_window (fov: a copy of the model that says so)")
+    ap.add_argument("--load", action="store_true", help="two busy processes spin the cores for the whole run")
     args = ap.parse_args(argv)
     if args.decisions < 10:
         ap.error("--decisions must be >= 10")
@@ -113,14 +154,29 @@ def main(argv: list[str] | None = None) -> int:
     fault = args.fault or drill_spec("lidar-hangup", round(args.decisions / 8.0 / 3.0, 1), 2.0)
     work = Path(tempfile.mkdtemp(prefix="lidarpilot-bench-hil-"))
     print(f"closed loop at A1M8 rate x{args.speed:g}: emulator + daemon processes, paper world, {model.name}, "
-          f"{args.decisions} decisions per run", flush=True)
-    runs = {"clean": _one(model, args.decisions, args.speed, None, work / "clean")}
-    print("clean run")
-    print("\n".join(_fmt(runs["clean"])), flush=True)
-    if not args.no_fault_run:
-        runs["fault"] = _one(model, args.decisions, args.speed, fault, work / "fault")
-        print(f"with fault drill {fault}")
-        print("\n".join(_fmt(runs["fault"])), flush=True)
+          f"{args.decisions} decisions per run{', 2 busy processes' if args.load else ''}", flush=True)
+    designs = ["new", "old"] if args.design == "both" else [args.design]
+    windows = ["revolution", "fov"] if args.window == "both" else [args.window]
+    models = {w: model if w == "revolution" else with_decision_window(model, w, work / f"{model.stem}-{w}.onnx")
+              for w in windows}
+    plain = designs == ["new"] and windows == ["revolution"]  # today's output: "clean" and "fault"
+    runs = {}
+    load = busy_load() if args.load else []
+    try:
+        for d in designs:
+            for w in windows:
+                tag = "" if plain else f"{d}-{w}-"
+                runs[tag + "clean"] = r = _one(models[w], args.decisions, args.speed, None, work / f"{tag}clean", d)
+                print(f"clean run{'' if plain else f' ({d} design, {w} window)'}")
+                print("\n".join(_fmt(r)), flush=True)
+                if not args.no_fault_run:
+                    runs[tag + "fault"] = r = _one(models[w], args.decisions, args.speed, fault, work / f"{tag}fault",
+                                                   d)
+                    print(f"with fault drill {fault}{'' if plain else f' ({d} design, {w} window)'}")
+                    print("\n".join(_fmt(r)), flush=True)
+    finally:
+        for proc in load:
+            terminate(proc)
     print(f"logs and reports in {work}")
     if args.json:
         Path(args.json).write_text(json.dumps(runs, indent=2) + "\n")

@@ -22,6 +22,13 @@ reconnect. `setup` is the device and mode of the running stream (None until the 
 to legacy SCAN is said once (a warning, `setup.fallback`, a `lidar_mode_fallback` fault). A `lidar.mode` the
 device does not list ends the reader (`fatal_error`, the motor stopped): it is a configuration error.
 
+Decision windows (`set_decision_window`, a model whose contract's decision_window is "fov"): the reader then
+publishes a window of the last 360 degrees each time the encoder passes the field of view's close angle
+(runtime/lidar/window.py), instead of each revolution at its start flag; the start-flag revolution stays the
+unit of the checks, the counters, the state and the period (runtime/lidar/assembly.py: a window that began
+in a refused revolution is never published). Windows not decided on are counted by why (`stats()["windows"]`),
+never waited for.
+
 Faults are values: the reader counts `faults` and publishes `state`. `generation` increases with every
 (re)start of the stream, and each published `LidarUpdate` carries the generation it was recorded in, so data
 from before a fault can be recognised and refused.
@@ -57,6 +64,7 @@ from runtime.lidar.port import GuardedSerial, LidarTimeout
 from runtime.lidar.revolution import Revolution
 from runtime.lidar.setup import LidarSetup, ModeNotListed, baud_candidates, make_decoder, stream_settings
 from runtime.lidar.stream import ScanStream
+from runtime.lidar.window import FovWindow
 
 __all__ = [
     "LidarReader",
@@ -185,6 +193,12 @@ class LidarReader:
             raise ValueError("LidarReader: settings.device is empty")
         self.settings = settings
         self._on_change = on_change or (lambda: None)
+        self._on_publish: Callable[[LidarUpdate], None] | None = None
+        self._window: FovWindow | None = None
+        self._window_asked: tuple[FovWindow | None] | None = None
+        """A window asked for by `set_decision_window`, applied by the reader's thread at its next block."""
+        self.windows: Counter[str] = Counter()
+        """Decision windows: "published", and those not decided on, by fault kind."""
         self._lock = threading.Lock()
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
@@ -259,6 +273,22 @@ class LidarReader:
         self._thread.start()
         return self
 
+    def set_on_publish(self, on_publish: Callable[[LidarUpdate], None] | None) -> None:
+        """Have `on_publish(update)` called in the reader's thread with each revolution as it is published,
+        instead of `on_change` (state changes still call on_change): the daemon decides there, with no other
+        thread to wake (docs/runtime.md "Latency"). It must not block for long: the next read waits for it."""
+        self._on_publish = on_publish
+
+    def set_decision_window(self, window: FovWindow | None) -> None:
+        """Publish decision windows of `window` (a "fov" contract) instead of revolutions, from the reader
+        thread's next block on (None or a full window: revolutions)."""
+        self._window_asked = (None if window is None or window.full else window,)
+
+    @property
+    def decision_window(self) -> FovWindow | None:
+        """The window the reader publishes (None: revolutions)."""
+        return self._window
+
     def wait_ready(self, timeout_s: float) -> bool:
         """Wait until the first revolution is published."""
         return self._ready.wait(timeout_s)
@@ -292,6 +322,8 @@ class LidarReader:
             "last_error": self.last_error,
             "motor_stopped_on_exit": self.motor_stopped_on_exit,
             "bad_checksums": self._scan.bad_frames,
+            "decision_window": "revolution" if self._window is None else "fov",
+            "windows": dict(self.windows),
             **_setup_stats(self.setup),
         }
 
@@ -533,9 +565,14 @@ class LidarReader:
 
     def _feed(self, data: bytes, t: float) -> None:
         """Decode a block received at t, assemble it, publish the newest valid revolution it completes."""
+        if self._window_asked is not None:
+            (self._window,), self._window_asked = self._window_asked, None
+            self._scan.set_window(self._window)
         fed = self._scan.feed(data, t)
         if fed.completed:
             self._take(fed.completed, t)
+        if fed.windows:
+            self._take_windows(fed.windows)
         if fed.bad is not None:
             raise _StreamBroken("lidar_bad_frame", fed.bad)
 
@@ -567,18 +604,39 @@ class LidarReader:
                 self.skipped += 1
             newest = c.revolution
         if newest is not None:
-            self._publish(newest)
+            if self._window is None:
+                self._publish(newest)
         elif done[-1].revolution is None:
             self._transition(LidarState.CORRUPT, done[-1].why)
+
+    def _take_windows(self, windows: tuple[Completed, ...]) -> None:
+        """Count the windows a block closed and publish the newest that may be decided on."""
+        newest: Revolution | None = None
+        for w in windows:
+            if w.revolution is None:
+                self.windows[w.kind] += 1
+                log.debug("lidar: window not decided on: %s", w.why)
+            else:
+                if newest is not None:
+                    self.windows["skipped"] += 1
+                newest = w.revolution
+        if newest is not None:
+            self.windows["published"] += 1
+            self._publish(newest)
 
     def _publish(self, rev: Revolution) -> None:
         with self._lock:
             self._seq += 1
             self.revolutions += 1
-            self._latest = LidarUpdate(rev, self._seq, self._generation, time.monotonic())
+            self._latest = upd = LidarUpdate(rev, self._seq, self._generation, time.monotonic())
         self._transition(LidarState.OK)
-        self._ready.set()
-        self._on_change()
+        if not self._ready.is_set():
+            self._ready.set()
+        on_publish = self._on_publish
+        if on_publish is None:
+            self._on_change()
+        else:
+            on_publish(upd)
 
 
 def _setup_stats(setup: LidarSetup | None) -> dict:
