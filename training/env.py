@@ -68,9 +68,10 @@ TRAIN_EVAL_ARENA_SEED_BASE = 2**41
 def _calibrated_lidar(preset: PaperPreset):
     """(LidarProfile, LidarOptions) of the preset's calibrated lidar profile file, or (None, None) without one.
 
-    A preset without the `lidar_profile` field (presets of older runs) has none. ValueError (one line, naming
-    the file and key) for a file that cannot be used or whose base is not the preset's lidar_model."""
-    path = getattr(preset, "lidar_profile", "")
+    An empty `lidar_profile` (the default, and what runs saved before it existed load with) has none.
+    ValueError (one line, naming the file and key) for a file that cannot be used or whose base is not the
+    preset's lidar_model."""
+    path = preset.lidar_profile
     if not path:
         return None, None
     from sim.lidar.calibrated import load_lidar_profile

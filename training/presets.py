@@ -111,6 +111,9 @@ class PaperPreset:
     lidar_mode: str = "Standard"
     """The profile's scan mode simulated (its sample rate): Standard, the legacy SCAN every model has and the
     shipped model was trained in; a device's own default is its typical mode (docs/training.md)."""
+    lidar_profile: str = ""
+    """A calibrated lidar profile file (`lidarpilot calibrate`, docs/calibrate.md): the simulated lidar is that
+    unit (its options and beam geometry; the randomisation draws its ranges over them). "": the lidar_model's own."""
     base: str = "kobuki"
     """The base whose body is simulated (runtime/body.py: its radius, wheel track and limits) and recorded in
     the contract: 'kobuki' (the paper's TurtleBot 2) or 'arduino' (the ROSArduinoBridge reference robot), so a
