@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 
 import pytest
 
@@ -33,17 +32,6 @@ TINY = dict(learning_starts=100, buffer_size=2_000, eval_interval_steps=250, eva
             batch_size=32, train_frequency=1)
 
 
-@dataclass(frozen=True)
-class _Fast(FastPreset):
-    lidar_profile: str = ""
-    """The preset field the env reads (training/env.py `_calibrated_lidar`)."""
-
-
-@dataclass(frozen=True)
-class _Robust(RobustPreset):
-    lidar_profile: str = ""
-
-
 @pytest.fixture
 def profile_path(tmp_path):
     path = tmp_path / "my-lidar.toml"
@@ -63,7 +51,7 @@ def _assert_is_the_profile(env: LidarNavEnv, *, randomised: bool = False) -> Non
 
 @pytest.mark.timeout(120)
 def test_a_few_hundred_training_steps_on_the_profile(tmp_path, profile_path):
-    preset = _Fast(**TINY, lidar_profile=str(profile_path))
+    preset = FastPreset(**TINY, lidar_profile=str(profile_path))
     res = train(preset, "paper", 300, 0, tmp_path / "run", progress=False)
     assert res.steps == 300
     config = json.loads((tmp_path / "run" / "config.json").read_text())
@@ -76,7 +64,7 @@ def test_a_few_hundred_training_steps_on_the_profile(tmp_path, profile_path):
 
 
 def test_randomisation_draws_its_ranges_and_keeps_the_rest_of_the_profile(profile_path):
-    env = LidarNavEnv("paper", _Robust(lidar_profile=str(profile_path)))
+    env = LidarNavEnv("paper", RobustPreset(lidar_profile=str(profile_path)))
     env.reset(seed=4)
     _assert_is_the_profile(env, randomised=True)
     o = env.sim.lidar.options
@@ -89,7 +77,7 @@ def test_a_profile_of_another_model_than_the_presets_is_refused(tmp_path):
     path = tmp_path / "c1.toml"
     path.write_text('[lidar]\nbase = "C1M1"\n', encoding="utf-8")
     with pytest.raises(ValueError, match="base: C1M1, but the preset simulates a A1M8"):
-        LidarNavEnv("paper", _Fast(lidar_profile=str(path)))
+        LidarNavEnv("paper", FastPreset(lidar_profile=str(path)))
 
 
 def test_train_with_a_bad_profile_exits_2_with_one_line(tmp_path, capsys):
