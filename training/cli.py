@@ -269,7 +269,8 @@ def export_command(argv: list[str]) -> int:
         print(f"lidarpilot export: {args.model}: {str(e).splitlines()[0] if str(e) else type(e).__name__}",
               file=sys.stderr)
         return 2
-    print(f"wrote {args.out} ({report.size_bytes} bytes); onnx.checker ok; onnxruntime vs torch on "
+    against = "onnxruntime on both files" if args.model is not None else "onnxruntime vs torch"
+    print(f"wrote {args.out} ({report.size_bytes} bytes); onnx.checker ok; {against} on "
           f"{report.n_compared} observations: max abs error {report.max_abs_error:.3g}")
     if report.max_abs_error >= 1e-5:
         print("lidarpilot export: max abs error >= 1e-5", file=sys.stderr)
