@@ -155,6 +155,7 @@ def evaluate_command(argv: list[str]) -> int:
     from training.env import contract_from_preset
     from training.evaluate import (
         EVAL_START_CLEARANCE_M,
+        data_age,
         evaluate_policy,
         format_summary,
         load_onnx_policy,
@@ -198,7 +199,7 @@ def evaluate_command(argv: list[str]) -> int:
                               record_trajectories=min(args.episodes, 25),
                               domain_randomisation=args.randomise,
                               shield=SupervisorSettings() if args.shield else None, contract=contract)
-    metrics = summarise(results)
+    metrics = {**summarise(results), **data_age(results)}
     label = (f"{args.policy}{' + shield' if args.shield else ''} on {args.world}, "
              f"{preset.lidar_model} {preset.lidar_mode}, decided per {contract.decision_window}")
     shield_info, shield_text = {}, ""

@@ -153,6 +153,11 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
         self.world: World | None = None
         self.last_revolution: Revolution | None = None
         """The revolution the latest observation was built from (raw samples, for the runtime's shield)."""
+        self.last_data_age_ms = math.nan
+        """Age at the decision of the oldest sample of that revolution in the field of view (the daemon
+        report's data_age_ms); NaN with none."""
+        self.last_data_age_rev = math.nan
+        """... as a fraction of that revolution's duration."""
         self._reset_seed: int | None = None
 
     # -- episode set-up ---------------------------------------------------------------------------
@@ -247,20 +252,25 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
     # -- stepping ---------------------------------------------------------------------------------
     def _observe(self) -> np.ndarray:
         assert self.sim is not None
-        window = self.decision_window()
-        rev = self.sim.next_revolution() if window is None else self.sim.next_window(window)
+        fov = self.fov_window()
+        rev = self.sim.next_window(fov) if self.contract.decision_window == "fov" else self.sim.next_revolution()
         self.last_revolution = rev
+        self.last_data_age_ms = fov.data_age_ms(rev.t_s[fov.contains(rev.angle_deg)], rev.t_complete_s)
+        period_s = rev.t_complete_s - float(rev.t_s[0]) + self.sim.lidar.sample_period_s if len(rev) else math.nan
+        self.last_data_age_rev = self.last_data_age_ms / 1000.0 / period_s
         return build_observation(rev.angle_deg, rev.distance_mm, rev.quality, self.sim.pose, self.goal,
                                  self.spec_obs)
 
-    def decision_window(self) -> FovWindow | None:
-        """The window the contract decides on (runtime/lidar/window.py; None: the revolution, at the start
-        flag), for the simulated device: its beam geometry sets the close margin, as the robot's reader
-        takes its device's. The mount is the contract's (what the robot is configured with)."""
-        if self.contract.decision_window != "fov":
-            return None
+    def fov_window(self) -> FovWindow:
+        """The contract's field of view as a decision window (runtime/lidar/window.py) for the simulated
+        device: its beam geometry sets the close margin, as the robot's reader takes its device's. The mount is
+        the contract's (what the robot is configured with)."""
         assert self.sim is not None
         return FovWindow.for_spec(self.spec_obs, profile=self.sim.lidar.profile)
+
+    def decision_window(self) -> FovWindow | None:
+        """The window the contract decides on (None: the revolution, at the start flag)."""
+        return self.fov_window() if self.contract.decision_window == "fov" else None
 
     def _apply(self, v: float, w: float) -> None:
         """Command (v, w) (after the episode's action latency, the previous command still in force)."""

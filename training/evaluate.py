@@ -39,6 +39,7 @@ __all__ = [
     "EpisodeResult",
     "evaluate_policy",
     "summarise",
+    "data_age",
     "preset_for_contract",
     "simulated_lidar",
     "simulated_setup",
@@ -71,10 +72,15 @@ class EpisodeResult:
     """With the shield: decisions where no action was clear and the base was stopped instead."""
     blind_stops: int = 0
     """Decisions on a blind revolution, stopped by the env as the daemon's lidar_blind rule does (training/env.py)."""
+    data_age_ms: list[float] = dataclasses.field(default_factory=list)
+    """Per decision: the age of the oldest field-of-view sample it was taken on (LidarNavEnv.last_data_age_ms)."""
+    data_age_rev: list[float] = dataclasses.field(default_factory=list)
+    """... as a fraction of its revolution."""
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
-        d.pop("trajectory")
+        for bulky in ("trajectory", "data_age_ms", "data_age_rev"):  # summarised instead (`summarise`)
+            d.pop(bulky)
         return d
 
 
@@ -159,7 +165,10 @@ def evaluate_policy(
         traj = [info["pose"]] if i < record_trajectories else None
         outcome = "timeout"
         overrides = stops = 0
+        ages_ms, ages_rev = [], []
         while True:
+            ages_ms.append(env.last_data_age_ms)
+            ages_rev.append(env.last_data_age_rev)
             action, scores = act(obs)
             if shield is None:
                 obs, _, terminated, truncated, info = env.step(action)
@@ -186,6 +195,7 @@ def evaluate_policy(
             start_goal_distance_m=float(info["start_goal_distance_m"]), world=env.world.name,
             start=start, goal=goal, trajectory=np.asarray(traj) if traj is not None else None,
             shield_overrides=overrides, shield_stops=stops, blind_stops=int(info["blind_stops"]),
+            data_age_ms=ages_ms, data_age_rev=ages_rev,
         ))
     return results
 
@@ -250,6 +260,17 @@ def summarise(results: list[EpisodeResult]) -> dict[str, Any]:
     }
 
 
+def data_age(results: list[EpisodeResult]) -> dict[str, float]:
+    """p50 and p99 over every decision of the data age (`EpisodeResult.data_age_ms`, `data_age_rev`); empty
+    where the episodes carry none."""
+    out = {}
+    for name in ("data_age_ms", "data_age_rev"):
+        v = np.asarray([a for r in results for a in getattr(r, name)], dtype=np.float64)
+        if v.size and not np.isnan(v).all():
+            out.update({f"{name}_p50": float(np.nanpercentile(v, 50)), f"{name}_p99": float(np.nanpercentile(v, 99))})
+    return out
+
+
 # --- loading the exported file ----------------------------------------------------------------------
 
 def load_onnx_policy(path: str | Path):
@@ -280,4 +301,6 @@ def format_summary(m: dict[str, Any]) -> str:
 
     return (f"episodes {m['episodes']}  success {f(m['success_rate'], '.3f')}  "
             f"collision {f(m['collision_rate'], '.3f')}  timeout {f(m['timeout_rate'], '.3f')}  "
-            f"steps-to-goal {f(m['mean_steps_to_goal'], '.1f')}  path-ratio {f(m['mean_path_ratio'], '.3f')}")
+            f"steps-to-goal {f(m['mean_steps_to_goal'], '.1f')}  path-ratio {f(m['mean_path_ratio'], '.3f')}"
+            + (f"  data age p50/p99 {m['data_age_ms_p50']:.1f}/{m['data_age_ms_p99']:.1f} ms "
+               f"({m['data_age_rev_p50']:.3f}/{m['data_age_rev_p99']:.3f} rev)" if "data_age_ms_p50" in m else ""))

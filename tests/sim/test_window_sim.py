@@ -162,6 +162,9 @@ def test_evaluate_overrides_the_models_decision_window(tmp_path, capsys):
         assert f"decided per {dw}" in capsys.readouterr().out
         runs[dw] = json.loads(out.read_text())
         assert runs[dw]["decision_window"] == dw
+    # the data age of the decisions (the oldest field-of-view sample, as a fraction of a revolution)
+    assert runs["fov"]["data_age_rev_p99"] <= 0.55 and runs["revolution"]["data_age_rev_p50"] > 0.97
+    assert 55.0 < runs["fov"]["data_age_ms_p50"] < 75.0
     # the same network and seed, other decision times: another path
     assert runs["fov"]["per_episode"][0]["path_length_m"] != runs["revolution"]["per_episode"][0]["path_length_m"]
     with pytest.raises(SystemExit) as e:
