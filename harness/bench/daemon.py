@@ -17,12 +17,15 @@ child of this module: what the export buys. The network is the paper's 183-124-1
 weights and a bias that always picks action 0, so the robot drives 0.2 m circles in free space and every
 decision is a real motion command.
 
-Designs (`--design`, issue 17): "new" decides in the lidar reader's thread as it publishes a revolution
-(the daemon's default, decision_thread "reader"); "old" wakes the control loop's thread for it (decision_thread
-"loop"), started as a child of this module. "both" runs them alternately, `--rounds` times each, in the same
-run, so a loaded machine loads both alike. `--load` starts two busy processes (one per core of a two-core
-machine) for the whole run: the tail under load. Each row also gives the GC collections per hour of the
-decision path (runtime/realtime.py GcControl) and the age of the field of view's oldest sample at decision.
+Designs (`--design`, issue 17; `DESIGNS`): "new" is the daemon as shipped (it decides in the lidar reader's
+thread as the reader publishes, and the reader reads the port finely only near the start flag and the
+window's close); "old" the one before (the control loop's thread woken for each decision, the port read
+every read_interval_ms); "reader-only" the new thread with the old reads. The old ones run as a child of this
+module. "both" runs new and old alternately, "all" the three, `--rounds` times each, in the same run, so a
+loaded machine loads each alike. `--window revolution|fov|both`: the model contract's decision_window.
+`--load` starts two busy processes (one per core of a two-core machine) for the whole run: the tail under
+load. Each row also gives the GC collections per hour of the decision path (runtime/realtime.py GcControl)
+and the age of the field of view's oldest sample at decision.
 
 `--speed K` runs the emulators K times faster than real time to shorten the wall time: latencies stay
 per-decision measurements, but the daemon then does K times the work per second, so its CPU share is
@@ -117,33 +120,39 @@ def _torch_child(argv: list[str]) -> int:
     return execute_run(cfg, TorchPolicy(net, contract, ckpt))
 
 
+DESIGNS = {"new": ("reader", True), "old": ("loop", False), "reader-only": ("reader", False)}
+"""design -> (the daemon's decision_thread, the reader's scheduled reads): "new" is the daemon as shipped;
+"old" today's design before issue 17 (the loop's thread woken for each decision, the port read every
+read_interval_ms); "reader-only" the new decision thread with the old uniform reads (what each part buys)."""
+
+
 def _design_child(argv: list[str]) -> int:
-    """`python -m harness.bench.daemon --design-child THREAD CMD ARGS...`: `lidarpilot CMD ARGS...`, where a
-    `run` gets the daemon's decision_thread THREAD ("reader" or "loop"); any other command is the CLI's own (so
-    this stands for the console script in harness/closed_loop.py too)."""
+    """`python -m harness.bench.daemon --design-child DESIGN CMD ARGS...`: `lidarpilot CMD ARGS...`, where a
+    `run` gets the daemon of DESIGN (`DESIGNS`); any other command is the CLI's own (so this stands for the
+    console script in harness/closed_loop.py too)."""
     from runtime import daemon as daemon_mod
     from runtime.cli import main as cli_main
     from runtime.cli import run_command
+    from runtime.lidar.reader import LidarReader
 
-    thread, rest = argv[0], argv[1:]
+    design, rest = argv[0], argv[1:]
     if not rest or rest[0] != "run":
         return cli_main(rest)
-    run_argv = rest[1:]
+    thread, scheduled_reads = DESIGNS[design]
 
     class _Daemon(daemon_mod.Daemon):
         def __init__(self, *args, **kwargs):
             super().__init__(*args, decision_thread=thread, **kwargs)
 
     daemon_mod.Daemon = _Daemon  # execute_run builds its Daemon from the module
-    return run_command(run_argv)
-
-
-DESIGN_THREADS = {"new": "reader", "old": "loop"}
+    if not scheduled_reads:  # every read_interval_ms, as before issue 17
+        LidarReader._next_read_s = lambda self, interval: interval
+    return run_command(rest[1:])
 
 
 def design_cmd(design: str) -> list[str]:
     """The command that stands for the `lidarpilot` console script with the daemon of `design`."""
-    return [sys.executable, "-m", "harness.bench.daemon", "--design-child", DESIGN_THREADS[design]]
+    return [sys.executable, "-m", "harness.bench.daemon", "--design-child", design]
 
 
 def with_decision_window(model: Path, window: str, out: Path) -> Path:
@@ -253,8 +262,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--decisions", type=int, default=2000, help="decisions per backend (default 2000)")
     ap.add_argument("--speed", type=float, default=1.0, help="emulator speed K (default 1: A1M8 rate)")
     ap.add_argument("--backend", choices=("onnx", "torch", "both"), default="both")
-    ap.add_argument("--design", choices=("new", "old", "both"), default="new",
-                    help="new: decide in the reader's thread; old: wake the loop's thread; both: alternately")
+    ap.add_argument("--design", choices=(*DESIGNS, "both", "all"), default="new",
+                    help="new: as shipped; old: before issue 17 (DESIGNS); both: new and old alternately; all: the "
+                         "three")
     ap.add_argument("--rounds", type=int, default=1, help="runs of each design, alternating (default 1)")
     ap.add_argument("--window", choices=("revolution", "fov", "both"), default="revolution",
                     help="the model contract's decision_window (both: each design with each, alternating)")
@@ -270,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     onnx_path, pt_path = _make_models(work, args.seed)
     fov_path = with_decision_window(onnx_path, "fov", work / "bench-fov.onnx")
     backends = ["onnx", "torch"] if args.backend == "both" else [args.backend]
-    designs = ["new", "old"] if args.design == "both" else [args.design]
+    designs = {"both": ["new", "old"], "all": list(DESIGNS)}.get(args.design, [args.design])
     windows = ["revolution", "fov"] if args.window == "both" else [args.window]
     designs = [f"{d}/{w}" for d in designs for w in windows]
     # the daemon makes about 8 decisions per emulated second; allow 3x that plus start-up

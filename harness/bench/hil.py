@@ -10,11 +10,12 @@ about the fault (time to zero, time to drive again).
 
 At the default speed 1 (real time, as on the robot) 2,000 decisions take about 4.5 minutes per run.
 
-Issue 17: `--design new|old|both` (the daemon deciding in the lidar reader's thread, or the old one waking the
-loop's thread: harness/bench/daemon.py), `--window revolution|fov|both` (the model's contract decision_window;
-fov: a copy of the model whose contract says so), each combination run in turn in the same invocation, and
-`--load` (two busy processes for the whole invocation). Each run also prints the age of the field of view's
-oldest sample at decision (the report's lidar.data_age_ms and data_age_revolutions) and the windows counted.
+Issue 17: `--design new|old|reader-only|both|all` (the daemon as shipped, deciding in the lidar reader's
+thread with the reads scheduled around the decision points, or the one before: harness/bench/daemon.py
+DESIGNS), `--window revolution|fov|both` (the model's contract decision_window; fov: a copy of the model
+whose contract says so), each combination run in turn in the same invocation, and `--load` (two busy
+processes for the whole invocation). Each run also prints the age of the field of view's oldest sample at
+decision (the report's lidar.data_age_ms and data_age_revolutions) and the windows counted.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import time
 from pathlib import Path
 
 from harness import closed_loop
-from harness.bench.daemon import busy_load, design_cmd, with_decision_window
+from harness.bench.daemon import DESIGNS, busy_load, design_cmd, with_decision_window
 from harness.closed_loop import run_closed_loop, terminate
 from harness.drills import check_drill, drill_spec
 
@@ -139,8 +140,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="the drill's fault (default: lidar-hangup for 2 s, a third of the way in)")
     ap.add_argument("--no-fault-run", action="store_true", help="only the clean run")
     ap.add_argument("--json", help="write both runs' numbers here")
-    ap.add_argument("--design", choices=("new", "old", "both"), default="new",
-                    help="new: decide in the reader's thread; old: wake the loop's thread; both: one after the other")
+    ap.add_argument("--design", choices=(*DESIGNS, "both", "all"), default="new",
+                    help="new: as shipped; old: before issue 17 (harness/bench/daemon.py DESIGNS); both: new and "
+                         "old, one after the other; all: the three")
     ap.add_argument("--window", choices=("revolution", "fov", "both"), default="revolution",
                     help="the model contract's decision_window (fov: a copy of the model that says so)")
     ap.add_argument("--load", action="store_true", help="two busy processes spin the cores for the whole run")
@@ -155,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(tempfile.mkdtemp(prefix="lidarpilot-bench-hil-"))
     print(f"closed loop at A1M8 rate x{args.speed:g}: emulator + daemon processes, paper world, {model.name}, "
           f"{args.decisions} decisions per run{', 2 busy processes' if args.load else ''}", flush=True)
-    designs = ["new", "old"] if args.design == "both" else [args.design]
+    designs = {"both": ["new", "old"], "all": list(DESIGNS)}.get(args.design, [args.design])
     windows = ["revolution", "fov"] if args.window == "both" else [args.window]
     models = {w: model if w == "revolution" else with_decision_window(model, w, work / f"{model.stem}-{w}.onnx")
               for w in windows}

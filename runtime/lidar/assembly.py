@@ -164,6 +164,11 @@ class Assembler:
         self.travel = 0.0
 
     @property
+    def last_angle_deg(self) -> float | None:
+        """The reported angle of the last sample pushed (None after a reset)."""
+        return self._last_angle
+
+    @property
     def stats(self) -> AngleStats:
         return AngleStats(self.count, self.max_step, self.travel)
 

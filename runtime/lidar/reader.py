@@ -85,6 +85,12 @@ log = logging.getLogger("lidarpilot.lidar")
 
 SPINUP_TIMEOUT_S = 3.0
 """After SCAN, the first sample may take this long (the motor spins up, the rotation stabilises)."""
+COARSE_READ_S = 0.02
+"""Longest pause between two reads of the port while the next event is far (see `_next_read_s`)."""
+FINE_READ_LEAD_DEG = 25.0
+"""How far ahead of the next event (the start flag or the window's close, reported angle) the reader goes
+back to reading every `read_interval_ms`: more than a triangulating device's lead of its swept angle over the
+reported one (A1M8: ~8 deg, runtime/lidar/window.py), a block of samples and the period's error."""
 REJECTS_BEFORE_RESTART = 3
 """Revolutions in a row refused on their own samples (implausible or corrupt) that are treated as a misaligned
 stream (restart)."""
@@ -551,7 +557,7 @@ class LidarReader:
                     time.sleep(wait)
             data = device.read_available()
             t = time.monotonic()
-            next_read = t + interval
+            next_read = t + self._next_read_s(interval)
             if not data:
                 if last_data_t is None:
                     if t - t_start > SPINUP_TIMEOUT_S:
@@ -562,6 +568,18 @@ class LidarReader:
             last_data_t = t
             self.bytes_read += len(data)
             self._feed(data, t)
+
+    def _next_read_s(self, interval: float) -> float:
+        """Seconds to the next read: `read_interval_ms` near the start flag and the window's close (where a
+        revolution completes, and a decision is due), so the sample that completes either is taken from the OS
+        within that interval; up to COARSE_READ_S while the encoder is far from both (the bytes wait in the
+        OS buffer, a few hundred at most). A read costs about the same fixed overhead whatever it holds, so
+        most of the reader's CPU time was in the reads taken far from any event."""
+        deg = self._scan.degrees_to_next_event()
+        if interval <= 0 or deg is None:
+            return interval
+        ahead_s = (deg - FINE_READ_LEAD_DEG) / 360.0 * self._period.period_s
+        return min(max(interval, ahead_s), COARSE_READ_S)
 
     def _feed(self, data: bytes, t: float) -> None:
         """Decode a block received at t, assemble it, publish the newest valid revolution it completes."""

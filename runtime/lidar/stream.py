@@ -100,6 +100,18 @@ class ScanStream:
             self.assembler = Assembler(self.settings, rules, self.window)
         self.assembler.reset()
 
+    def degrees_to_next_event(self) -> float | None:
+        """Reported degrees from the last sample to the next point where something is due: the start flag at
+        0 (a revolution completes; its time measures the period) and, with a window, its close threshold (a
+        decision), in [0, 360); None before the first sample of a stream."""
+        a = self.assembler.last_angle_deg
+        if a is None:
+            return None
+        to_flag = (0.0 - a) % 360.0
+        if self.window is None or self.window.full:
+            return to_flag
+        return min(to_flag, (self.window.close_at_deg - a) % 360.0)
+
     def restart(self, decoder: FrameDecoder) -> None:
         """A new scan of the same mode: a fresh decoder, no revolution in progress (the hold-off stays)."""
         self.decoder = decoder
