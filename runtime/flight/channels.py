@@ -100,7 +100,9 @@ def _dumps(obj: Any) -> bytes:
     return json.dumps(obj, separators=(",", ":")).encode()
 
 
-def _points(frame: Any) -> dict[str, Any]:
+def _points(frame: Any, stamp: dict[str, int]) -> bytes:
+    """The /lidar/points message. Its `data` (base64: nothing to escape) is put in as bytes, not through
+    json.dumps, whose scan of the ~35 kB string was a quarter of a decision's encoding time."""
     rev = frame.revolution
     n = len(rev)
     pts = np.empty(n, dtype=POINT_DTYPE)
@@ -125,8 +127,9 @@ def _points(frame: Any) -> dict[str, Any]:
             pts["new_scan"][0] = 1
     else:
         pts["new_scan"] = np.asarray(frame.new_scan, dtype=bool)
-    return {"frame_id": FRAME_LIDAR, "pose": _IDENTITY_POSE, "point_stride": POINT_DTYPE.itemsize,
-            "fields": POINT_FIELDS, "data": base64.b64encode(pts.tobytes()).decode("ascii"), "t_ref_s": t_ref}
+    head = _dumps({"timestamp": stamp, "frame_id": FRAME_LIDAR, "pose": _IDENTITY_POSE,
+                   "point_stride": POINT_DTYPE.itemsize, "fields": POINT_FIELDS, "t_ref_s": t_ref})
+    return b"".join((head[:-1], b',"data":"', base64.b64encode(pts.tobytes()), b'"}'))
 
 
 def encode_frame(frame: Any, contract: Any, unix_offset_s: float) -> list[tuple[str, bytes]]:
@@ -136,8 +139,7 @@ def encode_frame(frame: Any, contract: Any, unix_offset_s: float) -> list[tuple[
     stamp = _stamp(log_time_ns(frame.t_s, unix_offset_s))
     nb = frame.n_bins
     bins = np.asarray(frame.obs[:nb], dtype=np.float32)
-    cloud = _points(frame)
-    cloud["timestamp"] = stamp
+    cloud = _points(frame, stamp)
     half_fov = math.radians(spec.fov_deg) / 2
     ranges = np.round(spec.min_range_m + bins.astype(np.float64) * (spec.max_range_m - spec.min_range_m), 4)
     scan = {"timestamp": stamp, "frame_id": FRAME_BASE, "pose": _IDENTITY_POSE, "start_angle": -half_fov,
@@ -168,7 +170,7 @@ def encode_frame(frame: Any, contract: Any, unix_offset_s: float) -> list[tuple[
         "stages_ms": {k: float(v) for k, v in frame.stages_ms.items()},
         "t_written_s": frame.t_written_s,
     }
-    return [(T_POINTS, _dumps(cloud)), (T_BINS, _dumps(scan)), (T_POSE, _dumps(pose)), (T_TF, _dumps(tf_base)),
+    return [(T_POINTS, cloud), (T_BINS, _dumps(scan)), (T_POSE, _dumps(pose)), (T_TF, _dumps(tf_base)),
             (T_TF, _dumps(tf_lidar)), (T_DECISION, _dumps(decision))]
 
 

@@ -6,8 +6,10 @@ config), registers the channels of runtime/flight/channels.py, and then turns ea
 messages and each event into a /events message. A lidar identified adds a "lidar_setup" Metadata record and
 an /events message.
 
-Messages are collected into chunks of about one second (runtime/flight/mcap_writer.py), each handed to the
-OS when written: a killed daemon loses at most the last chunk, and `lidarpilot record check` reads the rest.
+The caller's thread only encodes a decision's messages and queues them; the recorder's own thread writes
+them into chunks of about one second of whole decisions (runtime/flight/mcap_writer.py), each handed to the
+OS when written, and also writes the open chunk when nothing came for a second: a killed daemon loses at
+most the last second and the queue, and `lidarpilot record check` reads the rest.
 
 Failure semantics are FlightRecorder's (runtime/record.py): a write that fails (disk full, file size limit,
 any OSError) never raises into the control loop; the file is closed with what was written so far, `error`
