@@ -409,7 +409,7 @@ class RecordFile:
                 try:
                     d = msg.json()
                     ok = isinstance(d, dict) and isinstance(d.get("i"), int)
-                except ValueError:
+                except (ValueError, RecursionError):  # not JSON, not UTF-8, nested too deep
                     ok = False
                 out.decisions += ok
                 out.unreadable_decisions += not ok
@@ -426,7 +426,7 @@ def _parse_values(values: dict[str, str]) -> dict[str, Any]:
     for k, v in values.items():
         try:
             out[k] = json.loads(v)
-        except ValueError:
+        except (ValueError, RecursionError):
             out[k] = v
     return out
 

@@ -315,3 +315,32 @@ def test_what_waits_in_a_chunk_is_written_when_decisions_stop_coming(tmp_path):
     with open_record(tmp_path / "idle.mcap") as rf:
         assert not rf.complete and rf.check().decisions == 2
     rec.close()
+
+
+def test_mutated_records_give_record_errors_or_read_to_a_cut_never_anything_else(tmp_path):
+    good = tmp_path / "good.mcap"
+    _record(good, n=6, chunk_interval_s=0.0)  # a chunk per decision
+    data = good.read_bytes()
+    rng = np.random.default_rng(11)
+    outcomes = set()
+    for case in range(150):
+        b = bytearray(data)
+        kind = case % 3
+        if kind == 0:  # a few flipped bits
+            for k in rng.integers(0, len(b), 3):
+                b[k] ^= 1 << int(rng.integers(0, 8))
+        elif kind == 1:  # cut anywhere
+            del b[int(rng.integers(1, len(b))):]
+        else:  # garbage over a stretch
+            k = int(rng.integers(0, len(b) - 64))
+            b[k:k + 64] = rng.integers(0, 256, 64, dtype=np.uint8).tobytes()
+        path = tmp_path / f"m{case}.mcap"
+        path.write_bytes(bytes(b))
+        try:
+            with open_record(path) as rf:
+                chk = rf.check()
+            outcomes.add("complete" if chk.complete else "cut")
+        except RecordError as e:
+            assert str(e).startswith(f"record {path}: ") and "\n" not in str(e)
+            outcomes.add("error")
+    assert outcomes == {"complete", "cut", "error"}
