@@ -180,7 +180,9 @@ class RecordFile:
         self._f.seek(0)
         magic = self._f.read(len(MAGIC))
         if magic != MAGIC:
-            raise self._error(0, "not an MCAP file (bad magic): not a flight record")
+            hint = ("it begins like a JSON-lines flight record (v1), which only `lidarpilot replay` reads"
+                    if magic[:1] == b"{" else "not a flight record")
+            raise self._error(0, f"not an MCAP file (bad magic): {hint}")
         self.profile = ""
         self.library = ""
         self.truncated_at_offset: int | None = None

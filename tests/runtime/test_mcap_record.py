@@ -207,6 +207,10 @@ def test_bad_files_are_one_line_errors(tmp_path):
     not_mcap.write_bytes(b"garbage" * 10)
     with pytest.raises(RecordError, match=r"record .*a.mcap: offset 0: not an MCAP file \(bad magic\)"):
         open_record(not_mcap)
+    v1 = tmp_path / "v1.jsonl"
+    FlightRecorder(v1, HEADER).close()
+    with pytest.raises(RecordError, match=r"bad magic\): it begins like a JSON-lines flight record \(v1\)"):
+        open_record(v1)
     plain = tmp_path / "plain.mcap"
     w = McapWriter(plain)
     w.register_channel("/x", "json", 0)
