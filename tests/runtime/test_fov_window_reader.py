@@ -200,3 +200,26 @@ def test_the_reader_publishes_windows_once_asked_and_counts_them():
         assert rev.t_s.max() <= rev.t_complete_s <= upd.t_published_s <= time.monotonic()
     seqs = [u.seq for u in got]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+
+
+def test_a_drifting_scan_rate_still_closes_one_window_per_revolution():
+    # the rate drifts: 420 samples a turn down to 250 (the angle step grows), windows close by angle
+    window = FovWindow.for_spec(SPEC, 0.0, profile=A1M8)
+    asm = Assembler(LidarSettings(device="x"), None, window)
+    turns = [np.arange(0.3, 360.0, step) for step in np.linspace(360 / 420, 360 / 250, 8)]
+    angle = np.concatenate(turns)
+    flags = np.zeros(angle.shape[0], bool)
+    flags[np.cumsum([0] + [len(t) for t in turns[:-1]])] = True
+    dec = LegacyScanDecoder().feed(encode_samples(flags, np.full(angle.shape[0], 15), angle,
+                                                  np.full(angle.shape[0], 1500.0)))
+    revs = asm.push(dec, len(dec), 1.0)
+    assert len(revs) == 7 and all(r.revolution is not None for r in revs)
+    wins = asm.windows
+    assert len(wins) == 8 and wins[0].kind == WINDOW_REFUSED
+    for w, before, after in zip(wins[1:], turns, turns[1:]):
+        # the tail of one turn from the close on, the head of the next up to it
+        assert w.revolution is not None
+        at = window.close_at_deg
+        swept_before = window.swept_deg_array(before, np.full(len(before), 1500.0))
+        swept_after = window.swept_deg_array(after, np.full(len(after), 1500.0))
+        assert len(w.revolution) == int(np.count_nonzero(swept_before > at)) + int(np.count_nonzero(swept_after <= at))
