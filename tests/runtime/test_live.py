@@ -555,3 +555,25 @@ def test_config_live_is_checked_naming_the_key(value, message):
     with pytest.raises(ConfigError, match=re.escape(message)):
         load_config(None, {"live": value})
     assert load_config(None, {"live": "0.0.0.0:1"}).live == "0.0.0.0:1"
+
+
+def test_events_wait_for_their_rate_and_none_is_lost():
+    clock = FakeClock()
+    srv = daemon_live_server("127.0.0.1:0", 10.0, CONTRACT, clock=clock).start()
+    try:
+        with connect(uri(srv), subprotocols=SUB, open_timeout=5) as client:
+            ev = hello(client)["/events"]["id"]
+            client.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 5, "channelId": ev}]}))
+            wait_until(lambda: srv.subscribed, 5.0, "subscribed")
+            for k in range(3):  # a goal, a stop and a warning at one instant
+                srv.event(Event(clock.t, "log", "warning", "lidarpilot", f"event {k}"))
+            names = [data_message(client.recv(timeout=5))[2]["message"]]
+            with pytest.raises(TimeoutError):  # the fake clock stands still: the next one waits
+                client.recv(timeout=0.3)
+            for _ in range(2):
+                clock.t += 0.1
+                names.append(data_message(client.recv(timeout=5))[2]["message"])
+            assert names == ["event 0", "event 1", "event 2"]
+        assert srv.stats()["events_sent"] == 3 and srv.stats()["events_dropped"] == 0
+    finally:
+        srv.close()
