@@ -577,3 +577,16 @@ def test_events_wait_for_their_rate_and_none_is_lost():
         assert srv.stats()["events_sent"] == 3 and srv.stats()["events_dropped"] == 0
     finally:
         srv.close()
+
+
+def test_a_fragmented_subscribe_and_a_clean_close(server):
+    with connect(uri(server), subprotocols=SUB, open_timeout=5) as client:
+        dec = hello(client)["/policy/decision"]["id"]
+        text = json.dumps({"op": "subscribe", "subscriptions": [{"id": 3, "channelId": dec}]})
+        client.send(iter([text[:5], text[5:20], text[20:]]))  # the client sends one message as three frames
+        wait_until(lambda: server.subscribed == {dec}, 5.0, "the fragmented subscription seen")
+        server.decision(make_frame(11))
+        assert data_message(client.recv(timeout=5))[:1] == (3,)
+        client.close()
+        assert client.protocol.close_rcvd is not None and client.protocol.close_rcvd.code == 1000
+    wait_until(lambda: server.stats()["clients"] == 0, 5.0, "the client gone")
