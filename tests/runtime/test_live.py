@@ -8,6 +8,7 @@ by the decisions that went on being handed over after the client stopped reading
 from __future__ import annotations
 
 import base64
+import contextlib
 import dataclasses
 import json
 import os
@@ -590,3 +591,66 @@ def test_a_fragmented_subscribe_and_a_clean_close(server):
         client.close()
         assert client.protocol.close_rcvd is not None and client.protocol.close_rcvd.code == 1000
     wait_until(lambda: server.stats()["clients"] == 0, 5.0, "the client gone")
+
+
+def _compose(parent: dict, child: dict) -> tuple[float, float, float]:
+    """(x, y, yaw) of `child` (a pose in the frame `parent` places) in parent's parent frame; planar."""
+    def planar(p):
+        pos, q = p.get("position") or p["translation"], p.get("orientation") or p["rotation"]
+        return pos["x"], pos["y"], 2 * np.arctan2(q["z"], q["w"])
+    (px, py, pa), (cx, cy, ca) = planar(parent), planar(child)
+    return px + np.cos(pa) * cx - np.sin(pa) * cy, py + np.sin(pa) * cx + np.cos(pa) * cy, pa + ca
+
+
+@pytest.mark.hil
+@pytest.mark.timeout(120)
+def test_both_views_compose_the_daemon_odometry_into_the_world(tmp_path):
+    """emulate --live and run --live together: world -> odom (the emulator's) composed with the daemon's
+    odometry lands on the true pose while the robot drives (odometry error only: a few cm)."""
+    from harness.closed_loop import lidarpilot_cmd, read_first_line, terminate
+    from tests.policy_models import make_goal_seeking_model
+
+    model = make_goal_seeking_model(tmp_path / "g.onnx")
+    truth_port, live_port = free_port(), free_port()
+    emu = subprocess.Popen(lidarpilot_cmd() + ["emulate", "--world", "paper", "--pose=-1.4,0,0.3",
+                                               "--live", f"127.0.0.1:{truth_port}"],
+                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    daemon = None
+    try:
+        paths = json.loads(read_first_line(emu, 30.0))
+        daemon = subprocess.Popen(lidarpilot_cmd() + [
+            "run", "--model", str(model), "--lidar", paths["lidar"], "--base", f"kobuki:{paths['base']}",
+            "--goal=1.0,0.0", "--max-decisions", "80", "--live", f"127.0.0.1:{live_port}"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        with connect_when_up(f"ws://127.0.0.1:{truth_port}", proc=emu) as truth, \
+                connect_when_up(f"ws://127.0.0.1:{live_port}", proc=daemon) as robot:
+            tch, rch = hello(truth, name="lidarpilot emulate"), hello(robot)
+            truth.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": 1, "channelId": tch["/tf_static"]["id"]}, {"id": 2, "channelId": tch["/sim/pose"]["id"]}]}))
+            robot.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": 1, "channelId": rch["/robot/pose"]["id"]}]}))
+            odom = data_message(truth.recv(timeout=10))[2]  # latched: first
+            assert odom["child_frame_id"] == "odom"
+            # pair each odometry pose with the truth nearest in time (both stamped with this machine's Unix time)
+            truths, odoms = [], []
+            while len(odoms) < 30:
+                _sid, ts, msg = data_message(robot.recv(timeout=10))
+                odoms.append((ts, msg["pose"]))
+                with contextlib.suppress(TimeoutError):
+                    while True:
+                        truths.append(data_message(truth.recv(timeout=0))[1:])
+        moved = np.hypot(odoms[-1][1]["position"]["x"], odoms[-1][1]["position"]["y"])
+        assert moved > 0.2, "the robot did not drive"
+        errors = []
+        for ts, pose in odoms[5:]:
+            t_ts, t_msg = min(truths, key=lambda tm: abs(tm[0] - ts))
+            if abs(t_ts - ts) > 0.15e9:
+                continue
+            x, y, _ = _compose(odom, pose)
+            tx, ty = t_msg["pose"]["position"]["x"], t_msg["pose"]["position"]["y"]
+            errors.append(np.hypot(x - tx, y - ty))
+        assert len(errors) >= 10 and max(errors) < 0.1, errors  # 0.3 m/s x 0.1 s of pairing apart, plus odometry
+    finally:
+        if daemon is not None and daemon.poll() is None:
+            terminate(daemon)
+        terminate(emu)
