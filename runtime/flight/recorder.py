@@ -22,7 +22,6 @@ for a path ending in ".jsonl".
 
 from __future__ import annotations
 
-import contextlib
 import json
 import queue
 import threading
@@ -67,17 +66,21 @@ class McapRecorder:
     """The MCAP flight record (see the module's docstring). Every Sink method returns at once and never raises:
     the caller's thread only encodes (~0.5 ms a decision) and queues; the file is written by the recorder's
     own thread ("flight-record"), so a disk that stalls never stalls the decision. A queue that is full (the
-    disk has not taken a write for QUEUE_ITEMS items, ~8 s at A1 rate) drops the decision (counted in
-    `decisions_dropped`, `queue_dropped`) rather than wait."""
+    disk has not taken `queue_bytes` of messages, ~50 s of A1 decisions) drops the decision (counted in
+    `decisions_dropped`, `queue_dropped`) rather than wait. The bound is in bytes, not items, so that a burst
+    (a simulation faster than real time, a test) that only starves the writer thread of the CPU for a while
+    is kept whole."""
 
-    QUEUE_ITEMS = 64
-    """Decisions and events waiting for the writer thread at most (~2.5 MB of A1 decisions)."""
+    QUEUE_BYTES = 16 << 20
+    """Encoded messages waiting for the writer thread at most, by default (~400 A1 decisions of ~39 kB)."""
     CLOSE_TIMEOUT_S = 10.0
     """close() waits this long for the writer thread to finish the file."""
 
     def __init__(self, path: str | Path, header: dict[str, Any], *, chunk_interval_s: float = 1.0,
-                 chunk_size: int = 1 << 20):
+                 chunk_size: int = 1 << 20, queue_bytes: int = QUEUE_BYTES):
         self.path = str(path)
+        self.queue_bytes = int(queue_bytes)
+        self._queued_bytes = 0
         self.error: str | None = None
         self.decisions = 0
         """Decisions handed to the recorder (written, waiting or dropped)."""
@@ -92,7 +95,7 @@ class McapRecorder:
         self._decisions_added = 0
         self._last_t_s: float | None = None
         self._count_lock = threading.Lock()  # decisions/events are counted from any thread (the log handler's)
-        self._q: queue.Queue = queue.Queue(self.QUEUE_ITEMS)
+        self._q: queue.SimpleQueue = queue.SimpleQueue()  # bounded by _put, in bytes
         self._offset_s = unix_offset_s()
         self._topic_ids: dict[str, int] = {}
         self._w: McapWriter | None = None
@@ -172,6 +175,8 @@ class McapRecorder:
             if item is None:
                 self._guarded(self._finish, "the record's end")
                 return
+            with self._count_lock:
+                self._queued_bytes -= item[3]
             if self._w is not None:
                 self._guarded(self._take, item[0], item)
 
@@ -184,7 +189,7 @@ class McapRecorder:
             self._failed(what, OSError(f"{type(e).__name__}: {e}"))
 
     def _take(self, item: tuple) -> None:
-        kind, payload, t_ns = item
+        kind, payload, t_ns, _size = item
         w = self._w
         if kind == "metadata":
             w.add_metadata(*payload)
@@ -207,12 +212,13 @@ class McapRecorder:
         self._bytes, self._chunks = w.bytes_written, w.chunks_written
         self._w = None
 
-    def _put(self, item: tuple) -> None:
-        try:
-            self._q.put_nowait(item)
-        except queue.Full:
-            with self._count_lock:
+    def _put(self, kind: str, payload: Any, t_ns: int, size: int) -> None:
+        with self._count_lock:
+            if self._queued_bytes + size > self.queue_bytes:
                 self.queue_dropped += 1
+                return
+            self._queued_bytes += size
+        self._q.put((kind, payload, t_ns, size))
 
     # -- the Sink interface ---------------------------------------------------------------------------
     def open(self, header: dict[str, Any]) -> None:
@@ -221,7 +227,8 @@ class McapRecorder:
     def lidar_setup(self, setup: dict[str, Any]) -> None:
         if self._w is None or self._closed:
             return
-        self._put(("metadata", ("lidar_setup", encode_lidar_setup(setup)), 0))
+        meta = encode_lidar_setup(setup)
+        self._put("metadata", ("lidar_setup", meta), 0, sum(len(k) + len(v) for k, v in meta.items()))
         text = ", ".join(f"{k} {setup[k]}" for k in ("model", "mode", "sample_rate_hz", "baudrate") if k in setup)
         # at the time of the last decision or event: the daemon's clock (which may not be time.monotonic())
         t_s = time.monotonic() if self._last_t_s is None else self._last_t_s
@@ -234,12 +241,11 @@ class McapRecorder:
         if self._w is None or self._closed:
             return
         try:
-            item = ("decision", encode_frame(frame, self._contract, self._offset_s),
-                    log_time_ns(frame.t_s, self._offset_s))
+            messages = encode_frame(frame, self._contract, self._offset_s)
         except Exception as e:  # a frame we cannot encode: say so, never raise into the loop
             self.error = self.error or f"decision {frame.i} not encoded: {type(e).__name__}: {e}"
             return
-        self._put(item)
+        self._put("decision", messages, log_time_ns(frame.t_s, self._offset_s), sum(len(d) for _, d in messages))
 
     def event(self, event: Event) -> None:
         with self._count_lock:
@@ -247,7 +253,8 @@ class McapRecorder:
         self._last_t_s = event.t_s
         if self._w is None or self._closed:
             return
-        self._put(("event", [encode_event(event, self._offset_s)], log_time_ns(event.t_s, self._offset_s)))
+        message = encode_event(event, self._offset_s)
+        self._put("event", [message], log_time_ns(event.t_s, self._offset_s), len(message[1]))
 
     def close(self) -> None:
         """Write what is queued, the last chunk, the summary and the footer, and close (never raises; waits
@@ -258,8 +265,7 @@ class McapRecorder:
         t = self._thread
         if t is None:
             return
-        with contextlib.suppress(queue.Full):  # a stalled disk: the join below gives up too
-            self._q.put(None, timeout=self.CLOSE_TIMEOUT_S)
+        self._q.put(None)
         t.join(self.CLOSE_TIMEOUT_S)
         if t.is_alive() and self.error is None:
             self.error = f"the record's end not written: the disk took no write for {self.CLOSE_TIMEOUT_S:g} s"

@@ -291,9 +291,9 @@ def test_record_check_command(tmp_path):
 def test_a_stalled_disk_never_blocks_the_caller_and_drops_what_does_not_fit(tmp_path):
     """The file is a pipe nobody reads yet: the writer thread blocks in write(), as on a stalled disk."""
     r_fd, w_fd = os.pipe()
-    rec = McapRecorder(f"/proc/self/fd/{w_fd}", HEADER, chunk_interval_s=0.0)
+    rec = McapRecorder(f"/proc/self/fd/{w_fd}", HEADER, chunk_interval_s=0.0, queue_bytes=1 << 20)
     os.close(w_fd)
-    frames = synthetic_frames(McapRecorder.QUEUE_ITEMS * 3, samples=1000)
+    frames = synthetic_frames(80, samples=1000)  # ~3 MB of messages: ~25 fit in the queue
     for f in frames:  # returns: encoding and a queue slot, or a drop
         rec.decision(f)
     assert rec.queue_dropped > 0
