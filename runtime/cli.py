@@ -186,7 +186,8 @@ def build_run_parser() -> argparse.ArgumentParser:
                     help="a goal in the odometry frame at start-up, metres (repeatable, visited in order)")
     ap.add_argument("--config", metavar="FILE.toml", help="configuration file")
     ap.add_argument("--report", metavar="FILE.json", help="write a JSON report on every exit")
-    ap.add_argument("--record", metavar="FILE", help="write a flight record of every decision")
+    ap.add_argument("--record", metavar="FILE",
+                    help="write a flight record of every decision: MCAP (docs/record.md), JSON lines for FILE.jsonl")
     ap.add_argument("--exit-on-goal", action="store_true", default=None, help="exit 0 once the last goal is reached")
     ap.add_argument("--log-level", choices=config_mod.LOG_LEVELS, help="default info")
     ap.add_argument("--startup-timeout", metavar="S", type=float, help="wait this long for the devices (default 30)")
