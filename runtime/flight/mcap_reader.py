@@ -103,6 +103,10 @@ class _Cut(Exception):
         self.offset, self.reason = offset, reason
 
 
+class _Damaged(_Cut):
+    """A chunk whose CRC-32 does not match (internal: an error in a complete file, the cut of a cut one)."""
+
+
 class _Body:
     """A cursor over one record's body; a field that runs past its end is a RecordError at `offset`."""
 
@@ -320,7 +324,8 @@ class RecordFile:
         schema_name = self._schemas.get(sid, ("", ""))[0]
         return McapMessage(topic, schema_name, encoding, log_t, pub_t, seq, bytes(data[_MESSAGE_HEAD.size:]))
 
-    def _chunk(self, data: bytes, offset: int, topics: set[str] | None) -> Iterator[McapMessage]:
+    def _chunk_records(self, data: bytes, offset: int) -> memoryview:
+        """The records inside a chunk, its size and CRC-32 checked."""
         body = _Body(data, offset, self._error)
         body.u64(), body.u64()
         size, crc, compression = body.u64(), body.u32(), body.string()
@@ -331,9 +336,11 @@ class RecordFile:
         if len(records) != size:
             raise self._error(offset, f"a chunk of {len(records)} bytes that says it holds {size}")
         if crc and zlib.crc32(records) != crc:
-            raise self._error(offset, f"chunk CRC-32 {zlib.crc32(records):#010x}, the chunk says {crc:#010x}: "
-                              "its bytes are damaged")
-        view = memoryview(records)
+            raise _Damaged(offset, f"chunk CRC-32 {zlib.crc32(records):#010x}, the chunk says {crc:#010x}: "
+                           "its bytes are damaged")
+        return memoryview(records)
+
+    def _chunk(self, view: memoryview, offset: int, topics: set[str] | None) -> Iterator[McapMessage]:
         pos = 0
         while pos < len(view):
             if pos + 9 > len(view):
@@ -379,9 +386,21 @@ class RecordFile:
                     self.cut_reason = ("the file ends inside its summary section, after DataEnd: every message is "
                                        "there, the index is lost")
                 return
+            if op == 0 and not self.complete:  # zeros where a record should be: an end never written
+                self.truncated_at_offset = offset
+                self.cut_reason = "zero bytes where a record should begin (the end of the file was never written)"
+                return
             if op == Op.CHUNK:
+                try:
+                    view = self._chunk_records(data, offset)
+                except _Damaged as e:
+                    if self.complete:
+                        raise self._error(e.offset, e.reason) from None
+                    # a cut file's damaged chunk: most likely its end, not written whole before a power loss
+                    self.truncated_at_offset, self.cut_reason = e.offset, e.reason
+                    return
                 self.chunks_read += 1
-                yield from self._chunk(data, offset, wanted)
+                yield from self._chunk(view, offset, wanted)
             elif op == Op.MESSAGE:
                 msg = self._message(data, offset, wanted)
                 if msg is not None:

@@ -20,6 +20,9 @@ Errors: OSError from the file goes to the caller (runtime/flight/recorder.py kee
 
 from __future__ import annotations
 
+import errno
+import io
+import os
 import struct
 import zlib
 from pathlib import Path
@@ -75,7 +78,7 @@ class McapWriter:
 
     def __init__(self, path_or_file: str | Path | IO[bytes], profile: str = "lidarpilot",
                  library: str = "lidarpilot", *, chunk_size: int = 1 << 20, chunk_interval_s: float = 1.0,
-                 auto_chunk: bool = True):
+                 auto_chunk: bool = True, fsync: bool = False):
         if isinstance(path_or_file, (str, Path)):
             self._f: IO[bytes] = open(path_or_file, "wb")  # noqa: SIM115 - closed in finish()/close()
             self._own = True
@@ -86,6 +89,9 @@ class McapWriter:
         self.auto_chunk = auto_chunk
         """False: the caller writes chunks (when `chunk_due`), so that a chunk ends where it wants (a decision's
         messages all in one chunk)."""
+        self.fsync = fsync
+        """True: each flush also asks the OS to put the file on the disk (fsync), so a power loss loses no
+        more than a crash of the process; a file that cannot be synced (a pipe, a device) is only flushed."""
         self.bytes_written = 0
         self.chunks_written = 0
         self.finished = False
@@ -109,8 +115,18 @@ class McapWriter:
         self.bytes_written += len(data)
 
     def flush(self) -> None:
-        """Hand what was written to the OS (not the open chunk: that is written when full)."""
+        """Hand what was written to the OS (not the open chunk: that is written when full); with `fsync`,
+        wait until the OS has it on the disk."""
         self._f.flush()
+        if self.fsync:
+            try:
+                os.fsync(self._f.fileno())
+            except OSError as e:
+                if e.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EROFS):
+                    raise
+                self.fsync = False  # this kind of file cannot be synced: flushing is all there is
+            except (AttributeError, io.UnsupportedOperation):  # a file object without a descriptor
+                self.fsync = False
 
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
         schema_id = len(self._schemas) + 1

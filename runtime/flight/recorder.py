@@ -8,8 +8,9 @@ an /events message.
 
 The caller's thread only encodes a decision's messages and queues them; the recorder's own thread writes
 them into chunks of about one second of whole decisions (runtime/flight/mcap_writer.py), each handed to the
-OS when written, and also writes the open chunk when nothing came for a second: a killed daemon loses at
-most the last second and the queue, and `lidarpilot record check` reads the rest.
+OS and synced to the disk (fsync, in that thread) when written, and also writes the open chunk when nothing
+came for a second: a killed daemon, or a robot whose power is cut, loses at most the last second and the
+queue, and `lidarpilot record check` reads the rest.
 
 Failure semantics are FlightRecorder's (runtime/record.py): a write that fails (disk full, file size limit,
 any OSError) never raises into the control loop; the file is closed with what was written so far, `error`
@@ -48,6 +49,9 @@ from runtime.telemetry import Event, unix_offset_s
 __all__ = ["McapRecorder", "open_record", "RECORD_VERSION", "lidarpilot_version"]
 
 RECORD_VERSION = 2
+MIN_IDLE_S = 0.1
+"""The writer thread waits at least this long for a message before it writes the open chunk (a chunk
+interval of 0, a chunk per decision, must not make it spin)."""
 PROFILE = "lidarpilot"
 
 
@@ -111,7 +115,8 @@ class McapRecorder:
             return
         try:
             self._w = McapWriter(self.path, profile=PROFILE, library=f"lidarpilot {version}",
-                                 chunk_size=chunk_size, chunk_interval_s=chunk_interval_s, auto_chunk=False)
+                                 chunk_size=chunk_size, chunk_interval_s=chunk_interval_s, auto_chunk=False,
+                                 fsync=True)
             schema_ids: dict[str, int] = {}
             for ch in CHANNELS:
                 if ch.schema_name not in schema_ids:
@@ -167,7 +172,7 @@ class McapRecorder:
         nothing came for chunk_interval_s (the daemon waiting for its lidar: what it has is written)."""
         while True:
             try:
-                item = self._q.get(timeout=self.chunk_interval_s)
+                item = self._q.get(timeout=max(self.chunk_interval_s, MIN_IDLE_S))
             except queue.Empty:
                 if self._w is not None and self._w.buffered_messages:
                     self._guarded(self._write_chunk, "a chunk")

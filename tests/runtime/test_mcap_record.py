@@ -348,3 +348,28 @@ def test_mutated_records_give_record_errors_or_read_to_a_cut_never_anything_else
             assert str(e).startswith(f"record {path}: ") and "\n" not in str(e)
             outcomes.add("error")
     assert outcomes == {"complete", "cut", "error"}
+
+
+def test_an_end_never_written_whole_reads_as_a_cut_before_it(tmp_path):
+    """What a power loss can leave: the file's last blocks zeros, or its last chunk's bytes wrong."""
+    path = tmp_path / "run.mcap"
+    _record(path, n=20, chunk_interval_s=0.4)
+    data = path.read_bytes()
+    cut_at = len(data) // 2
+    before = open_record(_cut(path, cut_at, tmp_path / "cut.mcap")).check()  # what a plain cut there reads
+    assert 0 < before.decisions < 20
+    zeros = tmp_path / "zeros.mcap"
+    k = before.truncated_at_offset  # where the chunk the cut fell in begins
+    zeros.write_bytes(data[:k] + bytes(len(data) - k))  # the file's size written, its last blocks not
+    with open_record(zeros) as rf:
+        chk = rf.check()
+    assert not chk.complete and "zero bytes" in chk.cut_reason
+    assert chk.decisions == before.decisions and chk.messages == before.messages
+    # the chunk the cut fell in, whole but with a byte changed, and the rest of the file without its footer
+    damaged = bytearray(data[:-64])
+    damaged[k + 200] ^= 0xFF
+    (tmp_path / "damaged.mcap").write_bytes(bytes(damaged))
+    with open_record(tmp_path / "damaged.mcap") as rf:
+        chk = rf.check()
+    assert not chk.complete and chk.truncated_at_offset == k
+    assert "damaged" in chk.cut_reason and chk.decisions == before.decisions
