@@ -68,7 +68,7 @@ def _os_error_text(what: str, e: OSError) -> str:
 
 class McapRecorder:
     """The MCAP flight record (see the module's docstring). Every Sink method returns at once and never raises:
-    the caller's thread only encodes (~0.5 ms a decision) and queues; the file is written by the recorder's
+    the caller's thread only encodes (~0.4 ms a decision) and queues; the file is written by the recorder's
     own thread ("flight-record"), so a disk that stalls never stalls the decision. A queue that is full (the
     disk has not taken `queue_bytes` of messages, ~50 s of A1 decisions) drops the decision (counted in
     `decisions_dropped`, `queue_dropped`) rather than wait. The bound is in bytes, not items, so that a burst
@@ -232,7 +232,11 @@ class McapRecorder:
     def lidar_setup(self, setup: dict[str, Any]) -> None:
         if self._w is None or self._closed:
             return
-        meta = encode_lidar_setup(setup)
+        try:
+            meta = encode_lidar_setup(setup)
+        except Exception as e:
+            self._give_up(f"lidar setup not encoded: {type(e).__name__}: {e}")
+            return
         self._put("metadata", ("lidar_setup", meta), 0, sum(len(k) + len(v) for k, v in meta.items()))
         text = ", ".join(f"{k} {setup[k]}" for k in ("model", "mode", "sample_rate_hz", "baudrate") if k in setup)
         # at the time of the last decision or event: the daemon's clock (which may not be time.monotonic())
@@ -247,8 +251,8 @@ class McapRecorder:
             return
         try:
             messages = encode_frame(frame, self._contract, self._offset_s)
-        except Exception as e:  # a frame we cannot encode: say so, never raise into the loop
-            self.error = self.error or f"decision {frame.i} not encoded: {type(e).__name__}: {e}"
+        except Exception as e:  # a frame we cannot encode: the record ends here, whole; never raise into the loop
+            self._give_up(f"decision {frame.i} not encoded: {type(e).__name__}: {e}")
             return
         self._put("decision", messages, log_time_ns(frame.t_s, self._offset_s), sum(len(d) for _, d in messages))
 
@@ -258,19 +262,31 @@ class McapRecorder:
         self._last_t_s = event.t_s
         if self._w is None or self._closed:
             return
-        message = encode_event(event, self._offset_s)
+        try:
+            message = encode_event(event, self._offset_s)
+        except Exception as e:
+            self._give_up(f"event {event.kind!r} not encoded: {type(e).__name__}: {e}")
+            return
         self._put("event", [message], log_time_ns(event.t_s, self._offset_s), len(message[1]))
+
+    def _give_up(self, error: str) -> None:
+        """Stop recording: what is queued is written and the file finished (a complete record up to here)."""
+        if self.error is None:
+            self.error = error
+        self._end()
+
+    def _end(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._q.put(None)
 
     def close(self) -> None:
         """Write what is queued, the last chunk, the summary and the footer, and close (never raises; waits
         CLOSE_TIMEOUT_S at most for a stalled disk)."""
-        if self._closed:
-            return
-        self._closed = True
+        self._end()
         t = self._thread
         if t is None:
             return
-        self._q.put(None)
         t.join(self.CLOSE_TIMEOUT_S)
         if t.is_alive() and self.error is None:
             self.error = f"the record's end not written: the disk took no write for {self.CLOSE_TIMEOUT_S:g} s"

@@ -4,6 +4,7 @@ and `lidarpilot record check`."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -373,3 +374,16 @@ def test_an_end_never_written_whole_reads_as_a_cut_before_it(tmp_path):
         chk = rf.check()
     assert not chk.complete and chk.truncated_at_offset == k
     assert "damaged" in chk.cut_reason and chk.decisions == before.decisions
+
+
+def test_a_frame_that_cannot_be_encoded_ends_the_record_whole(tmp_path):
+    rec = McapRecorder(tmp_path / "r.mcap", HEADER)
+    frames = synthetic_frames(4, samples=50)
+    rec.decision(frames[0])
+    rec.decision(dataclasses.replace(frames[1], pose=("x", 0.0, 0.0)))  # not a number: cannot be encoded
+    rec.decision(frames[2])
+    rec.close()
+    assert rec.failed and "decision 1 not encoded: ValueError" in rec.error
+    assert (rec.decisions, rec.decisions_written, rec.decisions_dropped) == (3, 1, 2)
+    with open_record(tmp_path / "r.mcap") as rf:
+        assert rf.complete and rf.check().decisions == 1
