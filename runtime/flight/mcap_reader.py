@@ -207,7 +207,10 @@ class RecordFile:
         self._data_start = len(MAGIC) + 9 + len(head[1])
         self.summary_start = self._read_footer()
         self.complete = self.summary_start is not None
-        header = self._header_from_summary() if self.complete else None
+        try:
+            header = self._header_from_summary() if self.complete else None
+        except _Cut as cut:  # a summary record, or what an index points at, past the end of the file
+            raise self._error(cut.offset, f"in the summary: {cut.reason}") from None
         if header is None:
             header = self._scan_for_header()
         if header is None:

@@ -387,3 +387,16 @@ def test_a_frame_that_cannot_be_encoded_ends_the_record_whole(tmp_path):
     assert (rec.decisions, rec.decisions_written, rec.decisions_dropped) == (3, 1, 2)
     with open_record(tmp_path / "r.mcap") as rf:
         assert rf.complete and rf.check().decisions == 1
+
+
+def test_a_summary_pointing_past_the_file_is_a_record_error(tmp_path):
+    path = tmp_path / "run.mcap"
+    _record(path, n=2)
+    data = bytearray(path.read_bytes())
+    summary_start = struct.unpack_from("<Q", data, len(data) - 8 - 20)[0]
+    # the first summary record's length made huge, the footer's CRC zeroed (= not checked)
+    struct.pack_into("<Q", data, summary_start + 1, 1 << 40)
+    struct.pack_into("<I", data, len(data) - 8 - 4, 0)
+    path.write_bytes(bytes(data))
+    with pytest.raises(RecordError, match=rf"offset {summary_start}: in the summary: a Schema record of"):
+        open_record(path)
