@@ -400,3 +400,40 @@ def test_a_summary_pointing_past_the_file_is_a_record_error(tmp_path):
     path.write_bytes(bytes(data))
     with pytest.raises(RecordError, match=rf"offset {summary_start}: in the summary: a Schema record of"):
         open_record(path)
+
+
+_JSON_TYPES = {"object": dict, "array": list, "string": str, "integer": int, "number": (int, float), "null": type(None)}
+
+
+def _conforms(value, schema: dict, where: str) -> None:
+    """The parts of JSON Schema our schemas use: type (one or a list), required, properties, items, oneOf consts."""
+    if "oneOf" in schema:
+        assert value in [c["const"] for c in schema["oneOf"]], f"{where}: {value!r} not one of the enum"
+        return
+    types = schema.get("type")
+    if types is not None:
+        types = [types] if isinstance(types, str) else types
+        assert any(isinstance(value, _JSON_TYPES[t]) and not (t in ("integer", "number") and isinstance(value, bool))
+                   for t in types), f"{where}: {value!r} is not {types}"
+    if isinstance(value, dict):
+        for key in schema.get("required", []):
+            assert key in value, f"{where}: no {key!r}"
+        for key, sub in schema.get("properties", {}).items():
+            if key in value:
+                _conforms(value[key], sub, f"{where}.{key}")
+    if isinstance(value, list) and "items" in schema:
+        for k, v in enumerate(value):
+            _conforms(v, schema["items"], f"{where}[{k}]")
+
+
+def test_every_message_has_what_its_schema_requires():
+    frame = synthetic_frames(1, samples=40)[0]
+    schema_of = {c.topic: c.schema for c in CHANNELS}
+    messages = encode_frame(frame, CONTRACT, 1.7e9) + [encode_event(Event(1.0, "goal", "info", "goal", "g"), 0.0)]
+    assert {t for t, _ in messages} == set(schema_of)
+    for topic, data in messages:
+        _conforms(json.loads(data), schema_of[topic], topic)
+    stopped = dict(encode_frame(dataclasses.replace(frame, action=None, q=None, proposed=None, stop="policy_fault",
+                                                    latency_ms=None, stages_ms={}, t_written_s=None),
+                                CONTRACT, 0.0))["/policy/decision"]
+    _conforms(json.loads(stopped), schema_of["/policy/decision"], "/policy/decision (a stop)")
