@@ -219,9 +219,17 @@ class Simulation:
         return block
 
     def _time_to_window_s(self, window: FovWindow) -> float:
-        """How far to advance next: to the last sample the encoder (extrapolated at its last step) takes
-        before the close threshold, with a margin for the scan rate's jitter; at least one sample."""
-        one = max(self.lidar.next_sample_time_s - self.t_s, 0.0)
+        """How far to advance next: through the sample whose encoder angle first reaches the close threshold
+        (it closes the window unless it is a near return whose swept angle lags), or, where the start flag
+        comes first, through the flag and one sample more (the flag's revolution has its own scan rate, which
+        the step between those two shows); at least one sample.
+
+        In the simulator a swept angle leads its encoder angle by the 1/64-degree quantisation at most, so no
+        earlier sample can close the window, and within a revolution the step is constant: a window takes two
+        advances, plus one sample now and then."""
+        period = self.lidar.sample_period_s
+        t_next = self.lidar.next_sample_time_s
+        one = max(t_next - self.t_s, 0.0)
         enc = self._enc_tail
         if enc.shape[0] < 2:
             return one
@@ -231,11 +239,13 @@ class Simulation:
         to_go = float(np.mod(window.close_at_deg - enc[-1], 360.0))
         if self._closer is not None and self._closer.armed and to_go > 360.0 - REARM_DEG:
             return one  # the encoder just past the threshold, the window not closed yet (a lagging sample)
-        # In the simulator a swept angle leads its encoder angle by the 1/64-degree quantisation at most, and
-        # the step changes only at the start flag, by the revolution's rate jitter (6 sigma to spare).
-        spare = 0.5 + 6.0 * self.lidar.options.rate_jitter_rel * to_go
-        n = int((to_go - spare) / step)
-        return one + max(n - 1, 0) * self.lidar.sample_period_s
+        t_close = t_next + max(math.ceil((to_go - 0.05) / step) - 1, 0) * period
+        t_flag = self.lidar.time_of_next_scan_start_s()
+        if t_flag < t_close - 1e-12:
+            if t_close - t_flag >= 2.5 * period:
+                return t_flag + period - self.t_s
+            return max(t_flag - period - self.t_s, one)  # the close just past the flag: sample by sample
+        return max(t_close - self.t_s, one)
 
     def distance_to(self, xy: Sequence[float]) -> float:
         x, y, _ = self.pose

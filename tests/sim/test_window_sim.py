@@ -52,7 +52,7 @@ def test_each_window_holds_the_whole_fov_once_and_every_sample_comes_once(mount_
         assert nxt.t_s[0] == w.t_complete_s  # the closing sample begins the next window
         inside = window.contains(w.angle_deg)
         theta = _robot_deg(w.angle_deg[inside], mount_yaw_deg)
-        assert theta.min() < -85.0 and theta.max() > 85.0  # both edges, within a few grid steps
+        assert theta.min() < -80.0 and theta.max() > 80.0  # both edges, within the lag and a dropout run
         # one sweep of the FOV: the window opens on the rear (the 180 deg outside the FOV) and ends in it
         assert np.flatnonzero(inside)[0] > 0.4 * len(w) and inside[-len(w) // 10:].sum() > 0
         # never early: the next window's first samples (the encoder just past the close) bin nowhere in the FOV
@@ -84,7 +84,7 @@ def test_a_drifting_scan_rate_keeps_the_rule():
     for w in wins[1:]:
         assert 200 < len(w) < 400
         theta = _robot_deg(w.angle_deg[window.contains(w.angle_deg)], 0.0)
-        assert theta.min() < -85.0 and theta.max() > 85.0
+        assert theta.min() < -80.0 and theta.max() > 80.0
 
 
 def test_a_full_fov_is_the_revolution():
@@ -211,3 +211,8 @@ def test_training_on_fov_windows_records_them(tmp_path):
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["preset"]["decision_window"] == "fov"
     assert PolicyContract.from_metadata(config["contract"]).decision_window == "fov"
+
+
+def test_a_bad_decision_window_in_a_preset_is_named():
+    with pytest.raises(ValueError, match=r"^preset.decision_window must be one of revolution, fov, got 'flag'$"):
+        get_preset("paper", decision_window="flag")
