@@ -118,6 +118,7 @@ def _daemon_runs(decisions: int, rounds: int, seed: int) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from runtime.flight.mcap_writer import ZSTD_AVAILABLE
     from runtime.flight.recorder import McapRecorder
     from runtime.record import FlightRecorder
 
@@ -138,8 +139,10 @@ def main(argv: list[str] | None = None) -> int:
         sinks = {
             "none": None,
             "jsonl (v1)": lambda: FlightRecorder(Path(tmp) / "run.jsonl", header),
-            "mcap (v2)": lambda: McapRecorder(Path(tmp) / "run.mcap", header),
+            "mcap (v2)": lambda: McapRecorder(Path(tmp) / "run.mcap", header, compression=""),
         }
+        if ZSTD_AVAILABLE:  # what the daemon writes where zstandard is installed
+            sinks["mcap zstd"] = lambda: McapRecorder(Path(tmp) / "run-zstd.mcap", header, compression="zstd")
         for name, make in sinks.items():
             per_s, size = _time_sink(make, frames, args.repeats)
             share = per_s * DECISION_RATE_HZ * 100

@@ -334,14 +334,35 @@ class RecordFile:
         size, crc, compression = body.u64(), body.u32(), body.string()
         records = body.take(body.u64())
         if compression:
-            raise self._error(offset, f"a chunk compressed with {compression!r}: this reader reads uncompressed "
-                              "chunks only (lidarpilot writes them so)")
+            records = self._decompress(records, compression, size, offset)
         if len(records) != size:
             raise self._error(offset, f"a chunk of {len(records)} bytes that says it holds {size}")
         if crc and zlib.crc32(records) != crc:
             raise _Damaged(offset, f"chunk CRC-32 {zlib.crc32(records):#010x}, the chunk says {crc:#010x}: "
                            "its bytes are damaged")
         return memoryview(records)
+
+    def _decompress(self, data: memoryview, compression: str, size: int, offset: int) -> bytes:
+        """A chunk's records, decompressed: zstd (what lidarpilot writes where zstandard is installed) or lz4
+        (other writers' default), each through its optional module."""
+        try:
+            if compression == "zstd":
+                import zstandard
+
+                return zstandard.ZstdDecompressor().decompress(bytes(data), max_output_size=size)
+            if compression == "lz4":
+                import lz4.frame
+
+                return lz4.frame.decompress(bytes(data))
+        except ImportError:
+            module = "zstandard" if compression == "zstd" else "lz4"
+            raise self._error(offset, f"a chunk compressed with {compression}: reading it needs the {module} module "
+                              f"(pip install {module})") from None
+        except Exception as e:  # zstandard.ZstdError, lz4's RuntimeError: the compressed bytes are damaged
+            raise _Damaged(offset, f"a {compression} chunk that does not decompress ({type(e).__name__}: {e}): "
+                           "its bytes are damaged") from None
+        raise self._error(offset, f"a chunk compressed with {compression!r}, which this reader does not know "
+                          "(zstd, lz4 or none)")
 
     def _chunk(self, view: memoryview, offset: int, topics: set[str] | None) -> Iterator[McapMessage]:
         pos = 0

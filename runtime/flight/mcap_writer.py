@@ -6,8 +6,10 @@ a uint64 little-endian length and its body.
 
 What this writer puts in the data section, in order:
   Header; each Schema and Channel as it is registered (outside any chunk, so a streaming reader of a cut
-  file knows them before any message); Metadata records as added; then Chunks ("" compression: none),
-  each followed by its MessageIndex records (one per channel in the chunk).
+  file knows them before any message); Metadata records as added; then Chunks, each followed by its
+  MessageIndex records (one per channel in the chunk). A chunk's records are compressed with zstd (MCAP's
+  "zstd") when `compression="zstd"` (the `zstandard` module: optional, `ZSTD_AVAILABLE`), else stored as they
+  are ("" compression); `default_compression()` picks zstd where the module is installed.
 A chunk is written, and the file flushed to the OS, when it holds `chunk_size` bytes or spans
 `chunk_interval_s` of log time (after the message that makes it so; or, with auto_chunk=False, when the
 caller says: runtime/flight/recorder.py ends chunks between decisions): a killed process loses at most the
@@ -28,7 +30,23 @@ import zlib
 from pathlib import Path
 from typing import IO
 
-__all__ = ["McapWriter", "MAGIC", "Op"]
+__all__ = ["McapWriter", "MAGIC", "Op", "COMPRESSIONS", "ZSTD_AVAILABLE", "default_compression"]
+
+try:  # optional: not in the robot's base install (docs/record.md "Size")
+    import zstandard as _zstd
+except ImportError:  # pragma: no cover - depends on the install
+    _zstd = None
+
+ZSTD_AVAILABLE = _zstd is not None
+COMPRESSIONS = ("", "zstd")
+ZSTD_LEVEL = 1
+"""zstd's fastest level: ~2.4x on a record's chunks for ~1.2 ms of CPU per second of A1 data (level 3: the
+same ratio at twice the cost; measured on a daemon's record)."""
+
+
+def default_compression() -> str:
+    """'zstd' where the zstandard module is installed, else '' (chunks stored as they are)."""
+    return "zstd" if ZSTD_AVAILABLE else ""
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -78,7 +96,13 @@ class McapWriter:
 
     def __init__(self, path_or_file: str | Path | IO[bytes], profile: str = "lidarpilot",
                  library: str = "lidarpilot", *, chunk_size: int = 1 << 20, chunk_interval_s: float = 1.0,
-                 auto_chunk: bool = True, fsync: bool = False):
+                 auto_chunk: bool = True, fsync: bool = False, compression: str = ""):
+        if compression not in COMPRESSIONS:
+            raise ValueError(f"compression must be one of {COMPRESSIONS}, got {compression!r}")
+        if compression == "zstd" and not ZSTD_AVAILABLE:
+            raise ValueError("compression 'zstd' needs the zstandard module (pip install zstandard)")
+        self.compression = compression
+        self._compressor = _zstd.ZstdCompressor(level=ZSTD_LEVEL) if compression == "zstd" else None
         if isinstance(path_or_file, (str, Path)):
             self._f: IO[bytes] = open(path_or_file, "wb")  # noqa: SIM115 - closed in finish()/close()
             self._own = True
@@ -196,9 +220,12 @@ class McapWriter:
         if not self._chunk:
             return
         records = b"".join(self._chunk)
+        size = len(records)
+        if self._compressor is not None:
+            records = self._compressor.compress(records)
         chunk_offset = self.bytes_written
-        body = (_U64.pack(self._chunk_start) + _U64.pack(self._chunk_end) + _U64.pack(len(records))
-                + _U32.pack(self._chunk_crc) + _string("") + _U64.pack(len(records)))
+        body = (_U64.pack(self._chunk_start) + _U64.pack(self._chunk_end) + _U64.pack(size)
+                + _U32.pack(self._chunk_crc) + _string(self.compression) + _U64.pack(len(records)))
         head = _RECORD_HEAD.pack(Op.CHUNK, len(body) + len(records))
         index_offsets: list[tuple[int, int]] = []
         index_start = chunk_offset + len(head) + len(body) + len(records)
@@ -219,7 +246,7 @@ class McapWriter:
         self._chunk_index.append(_record(Op.CHUNK_INDEX, _U64.pack(self._chunk_start) + _U64.pack(self._chunk_end)
                                          + _U64.pack(chunk_offset) + _U64.pack(len(head) + len(body) + len(records))
                                          + _U32.pack(len(offsets_map)) + offsets_map + _U64.pack(len(index_bytes))
-                                         + _string("") + _U64.pack(len(records)) + _U64.pack(len(records))))
+                                         + _string(self.compression) + _U64.pack(len(records)) + _U64.pack(size)))
         self.chunks_written += 1
         self._new_chunk()
         self.flush()

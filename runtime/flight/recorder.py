@@ -42,7 +42,7 @@ from runtime.flight.channels import (
     encode_lidar_setup,
     log_time_ns,
 )
-from runtime.flight.mcap_writer import McapWriter
+from runtime.flight.mcap_writer import McapWriter, default_compression
 from runtime.record import FORMAT, FlightRecorder
 from runtime.telemetry import Event, unix_offset_s
 
@@ -81,7 +81,7 @@ class McapRecorder:
     """close() waits this long for the writer thread to finish the file."""
 
     def __init__(self, path: str | Path, header: dict[str, Any], *, chunk_interval_s: float = 1.0,
-                 chunk_size: int = 1 << 20, queue_bytes: int = QUEUE_BYTES):
+                 chunk_size: int = 1 << 20, queue_bytes: int = QUEUE_BYTES, compression: str | None = None):
         self.path = str(path)
         self.queue_bytes = int(queue_bytes)
         self._queued_bytes = 0
@@ -94,6 +94,8 @@ class McapRecorder:
         self.queue_dropped = 0
         """Decisions and events dropped because the writer thread was behind (a stalled disk)."""
         self.chunk_interval_s = chunk_interval_s
+        self.compression = default_compression() if compression is None else compression
+        """The chunks' compression: 'zstd' where the zstandard module is installed (None asks for that), or ''."""
         self._bytes = 0
         self._chunks = 0
         self._decisions_added = 0
@@ -116,7 +118,7 @@ class McapRecorder:
         try:
             self._w = McapWriter(self.path, profile=PROFILE, library=f"lidarpilot {version}",
                                  chunk_size=chunk_size, chunk_interval_s=chunk_interval_s, auto_chunk=False,
-                                 fsync=True)
+                                 fsync=True, compression=self.compression)
             schema_ids: dict[str, int] = {}
             for ch in CHANNELS:
                 if ch.schema_name not in schema_ids:
@@ -143,8 +145,10 @@ class McapRecorder:
         return self.decisions - self.decisions_written
 
     def stats(self) -> dict[str, Any]:
-        """For the daemon's report: FlightRecorder's keys plus format, events, bytes, chunks, queue_dropped."""
-        return {"path": self.path, "format": "mcap", "decisions_written": self.decisions_written,
+        """For the daemon's report: FlightRecorder's keys plus format, compression, events, bytes, chunks,
+        queue_dropped."""
+        return {"path": self.path, "format": "mcap", "compression": self.compression or "none",
+                "decisions_written": self.decisions_written,
                 "decisions_dropped": self.decisions_dropped, "events": self.events, "bytes": self._bytes,
                 "chunks": self._chunks, "queue_dropped": self.queue_dropped, "error": self.error}
 

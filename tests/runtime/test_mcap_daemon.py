@@ -20,6 +20,7 @@ from mcap.stream_reader import StreamReader
 
 from runtime.flight.channels import points_to_samples
 from runtime.flight.mcap_reader import RecordError, open_record
+from runtime.flight.mcap_writer import ZSTD_AVAILABLE
 from tests.policy_models import make_goal_seeking_model
 from tests.runtime.live_loop import LiveLoop
 from tests.runtime.test_record_errors import file_size_limit
@@ -123,9 +124,10 @@ def test_a_record_over_the_file_size_limit_keeps_its_complete_chunks_and_the_run
     n = 40
     record = tmp_path / "limited.mcap"
     with LiveLoop(tmp_path) as loop:
-        # ~1 s chunks of ~0.35 MB at A1M8 Sensitivity: two fit, the third hits the limit (EFBIG)
+        # ~1 s chunks of ~0.35 MB at A1M8 Sensitivity (~0.15 MB in zstd where zstandard is installed, as it is
+        # with the dev extra): two fit, the third hits the limit (EFBIG)
         d = loop.start(model, args=["--max-decisions", str(n), "--record", str(record)],
-                       preexec_fn=file_size_limit(1_000_000))
+                       preexec_fn=file_size_limit(1_000_000 if not ZSTD_AVAILABLE else 350_000))
         rc = d.wait()
     assert rc == 0, d.stderr
     rep = d.report()

@@ -127,9 +127,26 @@ def test_our_reader_reads_an_mcap_writer_file(tmp_path):
         assert (msgs[5].topic, msgs[5].schema_name, msgs[5].log_time_ns, msgs[5].publish_time_ns, msgs[5].sequence) == (
             "/events", "foxglove.Log", 1005, 2005, 5)
         assert rf.truncated_at_offset is None
-    zstd = _their_file(tmp_path / "zstd.mcap", CompressionType.ZSTD)
-    with pytest.raises(RecordError, match=r"offset \d+: a chunk compressed with 'zstd'"), open_record(zstd) as rf:
-        list(rf.messages())
+    for kind in (CompressionType.ZSTD, CompressionType.LZ4):  # other writers' compressions, read through modules
+        with open_record(_their_file(tmp_path / f"{kind.name}.mcap", kind)) as rf:
+            assert rf.complete and [m.json()["i"] for m in rf.messages()] == list(range(40))
+
+
+def test_our_zstd_chunks_are_read_by_the_mcap_package_and_are_smaller(tmp_path):
+    plain, packed = tmp_path / "plain.mcap", tmp_path / "zstd.mcap"
+    _record(plain, compression="")
+    _record(packed, compression="zstd")
+    with open(packed, "rb") as f:
+        records = StreamReader(f, emit_chunks=True, validate_crcs=True).records
+        chunks = [r for r in records if type(r).__name__ == "Chunk"]
+    assert chunks and {c.compression for c in chunks} == {"zstd"}
+
+    def messages(path):
+        with open(path, "rb") as f:
+            return [(c.topic, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages()]
+
+    assert messages(packed) == messages(plain)
+    assert packed.stat().st_size < 0.7 * plain.stat().st_size
 
 
 def test_raw_samples_and_bins_come_back_exactly():
@@ -224,7 +241,7 @@ def test_bad_files_are_one_line_errors(tmp_path):
     with pytest.raises(RecordError, match="offset 8: a Header record of 28 bytes, 13 there: the file is cut short"):
         open_record(_cut(plain, 30, tmp_path / "plain_cut.mcap"))
     good = tmp_path / "good.mcap"
-    _record(good, n=4)
+    _record(good, n=4, compression="")  # stored as they are: the bit flipped below lands in a message
     data = bytearray(good.read_bytes())
     k = data.index(b'"ranges":[')  # in the first /policy/bins message
     data[k + 3] ^= 0x20  # one flipped bit inside the first chunk

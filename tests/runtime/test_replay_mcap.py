@@ -240,11 +240,13 @@ def test_a_v1_json_lines_record_replays_by_its_content_and_refuses_rebin(tmp_pat
     assert "holds the bins, not the raw samples: --rebin needs an MCAP record" in line
 
 
-def test_replay_and_rebin_stream_the_record(tmp_path, models):
+@pytest.mark.parametrize("compression", ["", "zstd"])
+def test_replay_and_rebin_stream_the_record(tmp_path, models, compression):
     policy = Policy.load(models["goal"])
     chunk = 1 << 18
-    path = write_record(tmp_path / "long.mcap", policy, frames_of(policy, 300), chunk_size=chunk)
-    size = path.stat().st_size
+    path = write_record(tmp_path / "long.mcap", policy, frames_of(policy, 300), chunk_size=chunk,
+                        compression=compression)
+    size = path.stat().st_size if not compression else 16 * chunk + 1  # chunk_size counts the records uncompressed
     tracemalloc.start()
     try:
         result = replay_file(path, policy, rebin=True)
