@@ -12,7 +12,7 @@ Layout (every section and key optional except where the daemon needs a value; fl
     goals = [[1.0, 0.5], [0.0, 0.0]]     # --goal X,Y (repeatable), odometry frame at start-up
     exit_on_goal = false                 # --exit-on-goal
     report = "/var/log/lidarpilot/report.json"   # --report
-    record = "/var/log/lidarpilot/flight.jsonl"  # --record
+    record = "/var/log/lidarpilot/flight.mcap"  # --record
     log_level = "info"                   # --log-level
     startup_timeout_s = 30.0             # --startup-timeout
     max_decisions = 0                    # --max-decisions (0: no limit)
