@@ -67,6 +67,11 @@ class BaseDriver(ABC):
     def state(self) -> BaseState:
         """Latest base state (alive flag, hazards, battery, firmware)."""
 
+    def hold_io(self, held: bool) -> None:
+        """A decision starts (True) or its command was written (False): a driver whose I/O thread decodes
+        feedback may let it wait meanwhile (SerialBase: the link's `hold_io`). Default: nothing."""
+        return None
+
     @property
     def max_decel_m_s2(self) -> float:
         """The deceleration (m/s^2, > 0) the base reaches at least when commanded zero at any speed, from
@@ -92,6 +97,9 @@ class SerialBase(BaseDriver):
     contact_losses = property(lambda self: self._link.contact_losses)
     damaged_frames = property(lambda self: self._link.damaged_frames)
     writes = property(lambda self: self._link.writes)
+
+    def hold_io(self, held: bool) -> None:
+        self._link.hold_io(held)
 
     @property
     def _thread(self) -> threading.Thread | None:

@@ -15,6 +15,11 @@ firmware_bridge/kobuki/driver.py) turns bytes into frames and answers them. What
 - `write(port, data)`: serialised with the port's close, bounded by `write_timeout_s`, returns the
   time.monotonic() right after the bytes went out (None when the port is gone or the write failed).
 
+- `hold_io(True)` while a decision is being made (the daemon's, until its command is written): bytes that
+  arrive meanwhile wait, keeping their arrival time, until `hold_io(False)` or HOLD_MAX_S, before the I/O
+  thread decodes and answers them, so the feedback's decoding never takes the interpreter (or the protocol's
+  lock) from a decision in progress (docs/runtime.md "Where the decision runs").
+
 `lock` guards the link's state and is the protocol's lock too: the callbacks `on_open`, `on_lost` and
 `on_contact_lost` run with it held, so a protocol's reaction (zero the command, note a feedback gap) is atomic
 with the transition; `on_bytes` runs without it. Methods marked "lock held" expect the caller to hold it.
@@ -40,6 +45,9 @@ LINK_DAMAGE_LIMIT = 2
 the frames that do pass its 8-bit XOR may be damaged too (1 in 256 passes by chance), so odometry and
 bumpers from it are not to be trusted. One isolated glitch is not enough; the state clears once the window
 holds fewer damaged frames again."""
+HOLD_MAX_S = 0.005
+"""Longest wait of arrived feedback bytes for a decision in progress (a decision takes about 1 ms; a hold
+that is never released costs each feedback frame this much, no more)."""
 BACKOFF_MIN_S = 0.05
 """The first retry after a failed open or a link loss; it doubles up to `reconnect_s`."""
 
@@ -100,6 +108,11 @@ class SerialLink:
         self.lock = threading.Lock()  # the state below (and the protocol's)
         self._write_lock = threading.Lock()  # port writes and port close
         self._closing = threading.Event()
+        self._free = threading.Event()
+        """Set while no decision holds the I/O thread's decoding (`hold_io`)."""
+        self._free.set()
+        self.holds_waited = 0
+        """Blocks of feedback that waited for a decision in progress."""
         self.thread: threading.Thread | None = None
         self._port: serial.SerialBase | None = None
         self.connected = False
@@ -155,6 +168,14 @@ class SerialLink:
             t = time.monotonic()
             self.writes += 1
         return t
+
+    def hold_io(self, held: bool) -> None:
+        """A decision starts (True) or its command is written (False): bytes arriving meanwhile are decoded
+        after it (at most HOLD_MAX_S later), with their arrival time."""
+        if held:
+            self._free.clear()
+        else:
+            self._free.set()
 
     # -- contact and health ---------------------------------------------------------------------------
     def heard(self, now: float) -> None:
@@ -275,6 +296,9 @@ class SerialLink:
                 continue
             now = time.monotonic()
             if data:
+                if not self._free.is_set():  # a decision in progress: after it, the arrival time kept
+                    self.holds_waited += 1
+                    self._free.wait(HOLD_MAX_S)
                 damaged = self._on_bytes(port, data, now)
                 if damaged:
                     self.note_damage(now, damaged)

@@ -492,7 +492,11 @@ class Daemon:
     def _decide_new(self, upd) -> None:
         """Lock held. Decide on a revolution not decided on yet; then the exit conditions and the idle GC."""
         self._last_seq = upd.seq
-        self._decide(upd)
+        self.base.hold_io(True)  # the base's feedback is decoded after the command is written
+        try:
+            self._decide(upd)
+        finally:
+            self.base.hold_io(False)
         if self.cfg.max_decisions and self.decisions >= self.cfg.max_decisions:
             self.request_stop(f"max_decisions: {self.cfg.max_decisions} decisions made")
         elif self.cfg.exit_on_goal and self.goals is not None and self.goals.done:
@@ -567,6 +571,7 @@ class Daemon:
         t_verdict = self._clock()
         # a stop goes out as the base's own stop (zero at once); everything else as a velocity
         t_written = base.stop() if verdict.is_stop else base.send_velocity(verdict.v_m_s, verdict.omega_rad_s)
+        base.hold_io(False)
         self.decisions += 1
         latency_ms = None
         if t_written is not None:

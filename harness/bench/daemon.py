@@ -120,10 +120,11 @@ def _torch_child(argv: list[str]) -> int:
     return execute_run(cfg, TorchPolicy(net, contract, ckpt))
 
 
-DESIGNS = {"new": ("reader", True), "old": ("loop", False), "reader-only": ("reader", False)}
-"""design -> (the daemon's decision_thread, the reader's scheduled reads): "new" is the daemon as shipped;
-"old" today's design before issue 17 (the loop's thread woken for each decision, the port read every
-read_interval_ms); "reader-only" the new decision thread with the old uniform reads (what each part buys)."""
+DESIGNS = {"new": ("reader", True, True), "old": ("loop", False, False), "reader-only": ("reader", False, False)}
+"""design -> (the daemon's decision_thread, the reader's scheduled reads, the base's feedback held during a
+decision): "new" is the daemon as shipped; "old" the design before issue 17 (the loop's thread woken for each
+decision, the port read every read_interval_ms, the base's I/O thread decoding feedback whenever it comes);
+"reader-only" the new decision thread alone (what each part buys)."""
 
 
 def _design_child(argv: list[str]) -> int:
@@ -138,7 +139,7 @@ def _design_child(argv: list[str]) -> int:
     design, rest = argv[0], argv[1:]
     if not rest or rest[0] != "run":
         return cli_main(rest)
-    thread, scheduled_reads = DESIGNS[design]
+    thread, scheduled_reads, held_feedback = DESIGNS[design]
 
     class _Daemon(daemon_mod.Daemon):
         def __init__(self, *args, **kwargs):
@@ -147,6 +148,10 @@ def _design_child(argv: list[str]) -> int:
     daemon_mod.Daemon = _Daemon  # execute_run builds its Daemon from the module
     if not scheduled_reads:  # every read_interval_ms, as before issue 17
         LidarReader._next_read_s = lambda self, interval: interval
+    if not held_feedback:  # the base's I/O thread decodes during a decision, as before issue 17
+        from firmware_bridge.link import SerialLink
+
+        SerialLink.hold_io = lambda self, held: None
     return run_command(rest[1:])
 
 
@@ -177,7 +182,8 @@ def busy_load(n: int = 2) -> list[subprocess.Popen]:
 
 
 def run_backend(backend: str, model: Path, work: Path, *, decisions: int, speed: float, seed: int,
-                timeout_s: float, design: str = "new", tag: str = "") -> dict:
+                timeout_s: float, design: str = "new", tag: str = "", lidar_mode: str = "",
+                config: Path | None = None) -> dict:
     lp = lidarpilot_cmd()
     emu = subprocess.Popen(
         lp + ["emulate", "--world", "paper", f"--pose={START_POSE}", "--seed", str(seed), "--speed", f"{speed:g}"],
@@ -190,6 +196,10 @@ def run_backend(backend: str, model: Path, work: Path, *, decisions: int, speed:
         paths = json.loads(read_first_line(emu, 60.0))
         run_args = ["--model", str(model), "--lidar", paths["lidar"], "--base", f"kobuki:{paths['base']}",
                     "--goal", "3,0", "--max-decisions", str(decisions), "--report", str(report)]
+        if lidar_mode:
+            run_args += ["--lidar-mode", lidar_mode]
+        if config is not None:
+            run_args += ["--config", str(config)]
         if backend == "onnx" and design == "new":
             cmd = lp + ["run", *run_args]
         elif backend == "onnx":
@@ -220,6 +230,8 @@ def run_backend(backend: str, model: Path, work: Path, *, decisions: int, speed:
         "data_age_ms": lidar.get("data_age_ms"),
         "data_age_revolutions": lidar.get("data_age_revolutions"),
         "decision_window": lidar.get("decision_window"),
+        "lidar_mode": lidar.get("mode"),
+        "windows": lidar.get("windows"),
         "exit_code": proc.returncode,
         "decisions": rep["decisions"],
         "latency_ms": rep["latency_ms"],
@@ -233,6 +245,7 @@ def run_backend(backend: str, model: Path, work: Path, *, decisions: int, speed:
         "spawn_to_first_command_s": None if first is None else round(first - t_spawn, 3),
         "stops_by_reason": rep["stops_by_reason"],
         "faults_by_kind": rep["faults_by_kind"],
+        "realtime_warnings": rep.get("realtime_warnings"),
     }
 
 
@@ -268,6 +281,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=1, help="runs of each design, alternating (default 1)")
     ap.add_argument("--window", choices=("revolution", "fov", "both"), default="revolution",
                     help="the model contract's decision_window (both: each design with each, alternating)")
+    ap.add_argument("--realtime", action="store_true",
+                    help="run the daemon with [realtime] enabled = true (SCHED_FIFO 10, where permitted)")
+    ap.add_argument("--lidar-mode", default="", help="the daemon's --lidar-mode (default: the device's typical)")
     ap.add_argument("--load", action="store_true", help="two busy processes spin the cores for the whole run")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
@@ -285,6 +301,10 @@ def main(argv: list[str] | None = None) -> int:
     designs = [f"{d}/{w}" for d in designs for w in windows]
     # the daemon makes about 8 decisions per emulated second; allow 3x that plus start-up
     timeout_s = 60.0 + 3.0 * args.decisions / (8.0 * args.speed)
+    config = None
+    if args.realtime:
+        config = work / "realtime.toml"
+        config.write_text("[realtime]\nenabled = true\npriority = 10\n")
     rows = []
     load = busy_load() if args.load else []
     try:
@@ -295,7 +315,8 @@ def main(argv: list[str] | None = None) -> int:
             design, window = d.split("/")
             model = pt_path if b != "onnx" else fov_path if window == "fov" else onnx_path
             rows.append(run_backend(b, model, work, decisions=args.decisions, speed=args.speed, seed=args.seed,
-                                    timeout_s=timeout_s, design=design, tag=f"-{window}{tag}"))
+                                    timeout_s=timeout_s, design=design, tag=f"-{window}{tag}",
+                                    lidar_mode=args.lidar_mode, config=config))
     finally:
         for proc in load:
             terminate(proc)
@@ -305,9 +326,11 @@ def main(argv: list[str] | None = None) -> int:
                          sort_keys=True))
         return 0 if ok else 1
     rate = "A1M8 rate" if args.speed == 1 else f"{args.speed:g}x A1M8 rate (CPU share is for that rate)"
-    print(f"\ndaemon vs emulators, paper world, {rate}{', 2 busy processes' if load else ''}; "
+    print(f"\ndaemon vs emulators, paper world, {rate}{', 2 busy processes' if load else ''}"
+          f"{', SCHED_FIFO 10' if args.realtime else ''}; "
           "decision latency = completing sample -> command written")
-    cols = [("backend", 8, lambda r: r["backend"]), ("design", 7, lambda r: r["design"]),
+    cols = [("backend", 8, lambda r: r["backend"]), ("design", 11, lambda r: r["design"]),
+            ("mode", 11, lambda r: r["lidar_mode"]),
             ("window", 10, lambda r: r["decision_window"] or "-"), ("decisions", 9, lambda r: r["decisions"]),
             ("p50 ms", 7, lambda r: _ms(r["latency_ms"], "p50")), ("p99 ms", 7, lambda r: _ms(r["latency_ms"], "p99")),
             ("max ms", 7, lambda r: _ms(r["latency_ms"], "max")),

@@ -193,3 +193,46 @@ def test_the_old_design_decides_in_the_loops_thread(tmp_path):
 def test_decision_thread_is_checked():
     with pytest.raises(ValueError, match="decision_thread"):
         Daemon(DaemonConfig(), None, decision_thread="other")
+
+
+def test_the_bases_feedback_waits_for_a_decision_in_progress_with_its_arrival_time(monkeypatch):
+    import os
+    import pty
+    import tty
+
+    from firmware_bridge import link as link_mod
+
+    monkeypatch.setattr(link_mod, "HOLD_MAX_S", 5.0)  # only the release ends the wait here
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    got: list[tuple[bytes, float]] = []
+    arrived = threading.Event()
+
+    def on_bytes(port, data, now):
+        got.append((data, now))
+        arrived.set()
+        return 0
+
+    link = link_mod.SerialLink(os.ttyname(slave), on_bytes=on_bytes, name="test", read_timeout_s=0.01)
+    link.start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while not link.connected:
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        link.hold_io(True)  # a decision starts
+        os.write(master, b"feedback")
+        assert not arrived.wait(0.2)  # held: not decoded while the decision runs
+        t_release = time.monotonic()
+        link.hold_io(False)  # its command written
+        assert arrived.wait(5.0)
+        data, now = got[0]
+        assert data == b"feedback" and now < t_release  # decoded after, stamped with its arrival
+        assert link.holds_waited == 1
+        arrived.clear()
+        os.write(master, b"more")  # not held: decoded at once
+        assert arrived.wait(5.0) and link.holds_waited == 1
+    finally:
+        link.close()
+        for fd in (master, slave):
+            os.close(fd)
