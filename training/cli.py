@@ -141,9 +141,22 @@ def evaluate_command(argv: list[str]) -> int:
     ap.add_argument("--decision-window", choices=["revolution", "fov"], default=None,
                     help="decide at the start flag (revolution) or when the field of view's window closes "
                          "(fov; runtime/lidar/window.py); default: the model's contract's")
+    ap.add_argument("--suite", choices=["indoor"],
+                    help="every world family of the suite, --episodes each, the same seeds for --model and every "
+                         "--baseline, one table and the paired comparison (training/suite.py)")
+    ap.add_argument("--baseline", action="append", default=[], choices=list(BASELINES),
+                    help="with --suite: a classical controller beside the model (repeat for several)")
+    ap.add_argument("--families", metavar="F1,F2",
+                    help="with --suite: only these families (default: all of the suite's)")
+    ap.add_argument("--preset", default="paper",
+                    help="with --suite and no --model: the preset whose action table the baselines drive")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
+    if args.suite:
+        from training.suite import suite_command
+
+        return suite_command(args, ap)
     if args.policy == "onnx" and not args.model:
         ap.error("--model FILE.onnx is required (or --policy dwa)")
 

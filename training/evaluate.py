@@ -57,7 +57,8 @@ class ActPolicy(Protocol):
 class EpisodeResult:
     seed: int
     outcome: str
-    """'success', 'collision' or 'timeout'."""
+    """'success', 'collision' (static: walls, furniture), 'collision_mover' (with a mover: the env's
+    info['collision_mover']) or 'timeout'."""
     steps: int
     path_length_m: float
     start_goal_distance_m: float
@@ -185,7 +186,7 @@ def evaluate_policy(
                 traj.append(info["pose"])
             if terminated or truncated:
                 if info["collision"]:
-                    outcome = "collision"
+                    outcome = "collision_mover" if info.get("collision_mover") else "collision"
                 elif info["goals_reached"] > 0:
                     outcome = "success"
                 break
