@@ -20,7 +20,11 @@ to stop for that step instead (counted in info's `blind_stops`), as the daemon w
 learns that a covered lens, or nothing in range, is open space to drive through.
 
 Worlds: 'paper', a TOML path, 'random:SEED' (one fixed arena), 'random' (a fresh arena every episode)
-or 'mix' (the paper room or a fresh arena, per episode). Training arenas are drawn with seeds below
+or 'mix' (the paper room or a fresh arena, per episode); the indoor families alike: 'rooms:SEED' one fixed
+world, 'rooms' a fresh one every episode (corridor, clutter, maze, crowd too; docs/worlds.md). In a world with
+walls or movers the start and goal come from `World.sample_start_goal`: the goal reachable at the robot's
+radius (a grid path search, sim/world/reachability.py), up to 6 m away, often behind a wall; info's
+`shortest_path_m` is that path's length (NaN elsewhere). Training arenas are drawn with seeds below
 2**32; with `arena_seed_base` set (evaluation), the arena of an episode reset with seed s is
 `random_world(arena_seed_base + s)`, so evaluation arenas are unseen by construction when the base is
 >= 2**32 (EVAL_ARENA_SEED_BASE).
@@ -45,7 +49,8 @@ from runtime.stops import is_blind
 from sim.body.robot import RobotParams
 from sim.body.simulation import Simulation
 from sim.lidar.model import LidarOptions
-from sim.world.world import World, WorldError, load_world, random_world
+from sim.world.reachability import sample_goal
+from sim.world.world import World, WorldError, family_names, family_world, load_world
 from training.presets import PaperPreset
 
 __all__ = [
@@ -59,6 +64,8 @@ __all__ = [
 
 TRAIN_ARENA_SEEDS = 2**32
 """Training draws random-arena seeds in [0, this)."""
+MAX_GOAL_DISTANCE_M = 6.0
+"""In a world with walls or movers, goals are drawn up to this far (straight line) from the start."""
 EVAL_ARENA_SEED_BASE = 2**40
 """`evaluate` uses arenas random_world(EVAL_ARENA_SEED_BASE + episode seed): never a training arena."""
 TRAIN_EVAL_ARENA_SEED_BASE = 2**41
@@ -142,8 +149,13 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
         """A calibrated device (the preset's `lidar_profile` file, docs/calibrate.md): its LidarProfile (the beam
         geometry) and LidarOptions, the base the randomisation draws around; (None, None) for the default."""
         self.blind_stops = 0
+        self.robot_radius_m = RobotParams.for_base(self.preset.base).radius_m
+        self.shortest_path_m = math.nan
+        """The shortest path to the goal at the robot's radius, in a world with walls or movers (else NaN)."""
         self._fixed_world: World | None = None
-        if self.world_spec not in ("random", "mix"):
+        self._fresh_family = "random" if self.world_spec == "mix" else self.world_spec
+        """The family a fresh world is drawn from every episode ('random' for 'mix')."""
+        if self.world_spec != "mix" and self.world_spec not in family_names():
             self._fixed_world = load_world(self.world_spec)
         self._paper_world = load_world("paper") if self.world_spec == "mix" else None
         low, high = observation_bounds(self.spec_obs)
@@ -168,8 +180,12 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
             assert self._paper_world is not None
             return self._paper_world
         if self.arena_seed_base is not None and self._reset_seed is not None:
-            return random_world(self.arena_seed_base + self._reset_seed)
-        return random_world(int(self.np_random.integers(TRAIN_ARENA_SEEDS)))
+            return family_world(self._fresh_family, self.arena_seed_base + self._reset_seed)
+        return family_world(self._fresh_family, int(self.np_random.integers(TRAIN_ARENA_SEEDS)))
+
+    def _walled(self) -> bool:
+        """Starts and goals drawn by reachability (a world with walls or movers), not by clearance alone."""
+        return self.world is not None and bool(self.world.walls or self.world.movers)
 
     def _lidar_options(self) -> tuple[LidarOptions, float]:
         """Per-episode lidar options and action latency (s) from the preset's randomisation ranges."""
@@ -197,6 +213,10 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
     def _sample_goal(self, x: float, y: float) -> tuple[float, float]:
         assert self.world is not None
         p = self.preset
+        if self._walled():
+            goal, self.shortest_path_m = sample_goal(self.world, self.np_random, (x, y), self.robot_radius_m,
+                                                     MAX_GOAL_DISTANCE_M, p.min_goal_distance_m)
+            return goal
         best, best_d = None, -1.0
         for _ in range(200):
             g = self.world.sample_free_point(self.np_random, p.goal_clearance_m)
@@ -217,13 +237,23 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
         options = options or {}
         p = self.preset
         self.world = self._choose_world()
+        self.shortest_path_m = math.nan
         try:
-            start = tuple(float(v) for v in options["start_pose"]) if "start_pose" in options else \
-                self.world.sample_free_pose(self.np_random, p.start_clearance_m)
+            if self._walled() and "start_pose" not in options:
+                sg = self.world.sample_start_goal(self.np_random, self.robot_radius_m, MAX_GOAL_DISTANCE_M,
+                                                  p.min_goal_distance_m, start_clearance_m=p.start_clearance_m)
+                start = sg.start_pose
+                if "goal" not in options:
+                    self.goal, self.shortest_path_m = sg.goal, sg.path_length_m
+            else:
+                start = tuple(float(v) for v in options["start_pose"]) if "start_pose" in options else \
+                    self.world.sample_free_pose(self.np_random, p.start_clearance_m)
         except WorldError as e:
             raise WorldError(f"{e} (start pose)") from None
-        self.goal = tuple(float(v) for v in options["goal"]) if "goal" in options else \
-            self._sample_goal(start[0], start[1])
+        if "goal" in options:
+            self.goal = tuple(float(v) for v in options["goal"])
+        elif not (self._walled() and "start_pose" not in options):
+            self.goal = self._sample_goal(start[0], start[1])
         lidar_opts, self._latency_s = self._lidar_options()
         self._slip = float(self.np_random.uniform(0.0, p.dr_wheel_slip)) \
             if self.domain_randomisation and p.dr_wheel_slip > 0 else 0.0
@@ -302,6 +332,7 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
             v, w = 0.0, 0.0
         prev_pose = self.sim.pose
         prev_collisions = self.sim.collisions
+        prev_mover = self.sim.collisions_mover
         self._apply(v, w)
         obs = self._observe()
         pose = self.sim.pose
@@ -309,6 +340,7 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
         self.steps += 1
         d = self.sim.distance_to(self.goal)
         collision = self.sim.collisions > prev_collisions or self.sim.in_collision
+        collision_mover = collision and (self.sim.collisions_mover > prev_mover or self.sim.in_collision_mover)
         terminated = False
         if collision:
             reward = p.reward_collision
@@ -331,9 +363,10 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
             reward = p.reward_not_closer
         self._dist = d
         truncated = (not terminated) and self.steps >= p.max_episode_steps
-        return obs, float(reward), bool(terminated), bool(truncated), self._info(collision=collision)
+        return obs, float(reward), bool(terminated), bool(truncated), \
+            self._info(collision=collision, collision_mover=collision_mover)
 
-    def _info(self, *, collision: bool) -> dict[str, Any]:
+    def _info(self, *, collision: bool, collision_mover: bool = False) -> dict[str, Any]:
         assert self.sim is not None and self.world is not None
         return {
             "pose": np.asarray(self.sim.pose, dtype=np.float64),
@@ -341,6 +374,8 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
             "goals_reached": self.goals_reached,
             "is_success": self.goals_reached > 0,
             "collision": bool(collision),
+            "collision_mover": bool(collision_mover),
+            "shortest_path_m": float(self.shortest_path_m),
             "distance_m": float(self.sim.distance_to(self.goal)),
             "path_length_m": float(self.path_length_m),
             "start_goal_distance_m": float(self.start_goal_distance_m),

@@ -8,6 +8,13 @@ The body is kinematic: it goes where its (v, omega) takes it, integrated exactly
 acceleration limits like the base's firmware. Before each move is accepted, pymunk checks the robot's
 circle against the world's shapes; an overlapping move is refused and reported as a collision (the robot
 stops against the obstacle instead of being silently pushed out of it).
+
+Movers (the world's moving circles, sim/world/movers.py) are checked geometrically each physics step, not
+as pymunk bodies: a mover's position is a pure function of time that nothing may change, and the robot is
+kinematic, so neither pushes the other (a kinematic-kinematic pair in pymunk has no contact response
+either); a mover never pushes the robot through a wall. A move of the robot that brings it deeper into a
+mover is refused like a move into a wall; a mover walking into a standing robot overlaps it. Either way
+the contact is counted as a mover collision (`collisions_mover`), apart from the static ones.
 """
 
 from __future__ import annotations
@@ -72,7 +79,7 @@ class RobotBody:
             shapes.append(pymunk.Segment(static, (x0, y0), (x1, y1), 0.0))
         for c in world.cylinders:
             shapes.append(pymunk.Circle(static, c.radius, (c.x, c.y)))
-        for b in world.boxes:
+        for b in world.solid_boxes:
             shapes.append(pymunk.Poly(static, [tuple(p) for p in b.corners()]))
         self.space.add(*shapes)
         self.body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
@@ -85,8 +92,15 @@ class RobotBody:
         self.omega = 0.0
         self.v_cmd = 0.0
         self.omega_cmd = 0.0
-        self.in_collision = False
-        self.collisions = 0
+        self.world = world
+        self.t_s = 0.0
+        """The body's clock (advanced by `step`): where the movers are."""
+        self._movers_t = math.nan
+        self._movers_at: list[tuple[float, float, float]] = []
+        self.in_contact_static = False
+        self.in_contact_mover = False
+        self.collisions_static = 0
+        self.collisions_mover = 0
         self.left_travel_m = 0.0
         self.right_travel_m = 0.0
         self._place(self.x, self.y, self.yaw)
@@ -112,10 +126,34 @@ class RobotBody:
             for q in self.space.shape_query(shape or self.shape)
         )
 
+    @property
+    def in_collision(self) -> bool:
+        """The bumper: a static obstacle or a mover within contact_margin_m."""
+        return self.in_contact_static or self.in_contact_mover
+
+    @property
+    def collisions(self) -> int:
+        """Contacts counted, static and mover together."""
+        return self.collisions_static + self.collisions_mover
+
     def _set_contact(self, touching: bool) -> None:
-        if touching and not self.in_collision:
-            self.collisions += 1
-        self.in_collision = touching
+        if touching and not self.in_contact_static:
+            self.collisions_static += 1
+        self.in_contact_static = touching
+
+    def _mover_clearance_m(self, x: float, y: float, t_s: float) -> float:
+        """Distance from the body's edge to the nearest mover's at time t_s (inf without movers)."""
+        if self._movers_t != t_s:
+            self._movers_t = t_s
+            self._movers_at = [(*m.position_at(t_s), m.radius) for m in self.world.movers]
+        return min((math.hypot(mx - x, my - y) - mr for mx, my, mr in self._movers_at),
+                   default=math.inf) - self.params.radius_m
+
+    def _set_mover_contact(self, clearance_m: float) -> None:
+        touching = clearance_m < self.params.contact_margin_m
+        if touching and not self.in_contact_mover:
+            self.collisions_mover += 1
+        self.in_contact_mover = touching
 
     def step(self, dt_s: float) -> bool:
         """Advance dt; returns True when this step collided (the move was refused).
@@ -134,14 +172,23 @@ class RobotBody:
             nx = self.x + r * (math.sin(self.yaw + w * dt_s) - math.sin(self.yaw))
             ny = self.y - r * (math.cos(self.yaw + w * dt_s) - math.cos(self.yaw))
         nyaw = math.atan2(math.sin(self.yaw + w * dt_s), math.cos(self.yaw + w * dt_s))
+        self.t_s += dt_s
         self._place(nx, ny, nyaw)
-        if self._overlaps():
+        static_hit = self._overlaps()
+        mover_hit = False
+        if self.world.movers:
+            old_clear = self._mover_clearance_m(self.x, self.y, self.t_s)
+            new_clear = self._mover_clearance_m(nx, ny, self.t_s)
+            mover_hit = new_clear < 0 and new_clear < old_clear
+        if static_hit or mover_hit:
             self._place(self.x, self.y, self.yaw)
-            self._set_contact(True)
+            self._set_contact(static_hit or self._overlaps(self.bumper))
+            self._set_mover_contact(-1.0 if mover_hit else old_clear if self.world.movers else math.inf)
             self.v = 0.0
             self.omega = 0.0
             return True
         self._set_contact(self._overlaps(self.bumper))
+        self._set_mover_contact(self._mover_clearance_m(nx, ny, self.t_s))
         half = p.wheelbase_m / 2
         self.left_travel_m += (v - w * half) * dt_s
         self.right_travel_m += (v + w * half) * dt_s

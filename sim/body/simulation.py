@@ -92,7 +92,22 @@ class Simulation:
 
     @property
     def collisions(self) -> int:
+        """Contacts counted: `collisions_static` + `collisions_mover`."""
         return self.robot.collisions
+
+    @property
+    def collisions_static(self) -> int:
+        """Contacts with the room, cylinders, boxes and walls."""
+        return self.robot.collisions_static
+
+    @property
+    def collisions_mover(self) -> int:
+        """Contacts with a mover, whichever of the two moved into the other."""
+        return self.robot.collisions_mover
+
+    @property
+    def in_collision_mover(self) -> bool:
+        return self.robot.in_contact_mover
 
     def set_command(self, v_m_s: float, omega_rad_s: float) -> None:
         self.robot.set_command(v_m_s, omega_rad_s)

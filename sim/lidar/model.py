@@ -233,7 +233,7 @@ class LidarModel:
         # origin: beam_offset to the clockwise side of the beam (so reported = beam + atan(off / r))
         ox = x + p.beam_offset_m * np.cos(phi - math.pi / 2)
         oy = y + p.beam_offset_m * np.sin(phi - math.pi / 2)
-        r, cos_inc = cast_rays_xy(self.world, ox, oy, ux, uy)
+        r, cos_inc = cast_rays_xy(self.world, ox, oy, ux, uy, t_s=t)  # movers where they are at t
         hx, hy = ox + r * ux, oy + r * uy
         dist_m = np.hypot(hx - x, hy - y)
         valid = np.isfinite(r) & (dist_m >= p.min_range_m) & (dist_m <= self.max_range_m)

@@ -25,10 +25,14 @@ def cast_rays(
 
 
 def cast_rays_xy(
-    world: World, ox: np.ndarray, oy: np.ndarray, dx: np.ndarray, dy: np.ndarray, max_range_m: float = np.inf
+    world: World, ox: np.ndarray, oy: np.ndarray, dx: np.ndarray, dy: np.ndarray, max_range_m: float = np.inf,
+    t_s: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """`cast_rays` on coordinate arrays (N,), with as few numpy calls as possible: the lidar model calls
-    it for every block of ~20 samples, where per-call overhead, not arithmetic, is the cost."""
+    it for every block of ~20 samples, where per-call overhead, not arithmetic, is the cost.
+
+    t_s (N,): each ray's time; the world's movers are then cast where they are at that time (without it,
+    movers are not seen: static geometry only)."""
     n = ox.shape[0]
     rows = np.arange(n)
     ox, oy, dx, dy = ox[:, None], oy[:, None], dx[:, None], dy[:, None]
@@ -64,10 +68,35 @@ def cast_rays_xy(
                 cc = np.abs(hx * dx[:, 0] + hy * dy[:, 0]) / rr[k]
                 best = np.where(better, tc, best)
                 best_cos = np.where(better, cc, best_cos)
+        if t_s is not None and world.movers:
+            best, best_cos = _cast_movers(world.mover_centres(t_s), ox[:, 0], oy[:, 0], dx[:, 0], dy[:, 0],
+                                          best, best_cos)
     if max_range_m != np.inf:
         best = np.where(best <= max_range_m, best, np.inf)
     best_cos[~np.isfinite(best)] = 0.0
     return best, best_cos
+
+
+def _cast_movers(centres: np.ndarray, ox: np.ndarray, oy: np.ndarray, dx: np.ndarray, dy: np.ndarray,
+                 best: np.ndarray, best_cos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearer hits on circles that differ ray by ray: centres (N, M, 3) x, y, radius at each ray's time."""
+    cx, cy, rr = centres[..., 0], centres[..., 1], centres[..., 2]
+    fx, fy = ox[:, None] - cx, oy[:, None] - cy
+    b = fx * dx[:, None] + fy * dy[:, None]
+    c = fx * fx + fy * fy - rr * rr
+    disc = b * b - c
+    t = -b - np.sqrt(disc)
+    t[~((disc >= 0) & (c > 0) & (t >= 0))] = np.inf
+    k = t.argmin(1)
+    rows = np.arange(t.shape[0])
+    tc = t[rows, k]
+    better = tc < best
+    if not better.any():
+        return best, best_cos
+    hx = ox + tc * dx - cx[rows, k]
+    hy = oy + tc * dy - cy[rows, k]
+    cc = np.abs(hx * dx + hy * dy) / rr[rows, k]
+    return np.where(better, tc, best), np.where(better, cc, best_cos)
 
 
 def pack_worlds(worlds: list[World]) -> tuple[np.ndarray, np.ndarray]:

@@ -17,6 +17,20 @@ World frame: origin at the room's centre, x east, y north, metres; yaw counter-c
     width = 0.4     # along the box's own x axis
     height = 0.2    # along the box's own y axis
     yaw = 0.3       # radians, counter-clockwise
+
+    [[wall]]        # a straight wall: a thin box from (x1, y1) to (x2, y2)
+    x1 = -2.0
+    y1 = 0.0
+    x2 = 0.5
+    y2 = 0.0
+    thickness = 0.1 # optional, metres (default 0.1)
+
+    [[mover]]       # a circle moving along a polyline on the simulation clock (sim/world/movers.py)
+    radius = 0.25
+    speed = 0.8     # m/s
+    path = [[-1.0, -1.0], [1.0, -1.0]]
+    loop = false    # optional: back and forth (default) or round the closed polygon
+    start_s = 0.0   # optional phase, seconds
 """
 
 from __future__ import annotations
@@ -30,10 +44,13 @@ import numpy as np
 import tomllib
 
 from runtime.files import InputFileError, InputFileMissing, read_bounded
+from sim.world.movers import Mover
 
 __all__ = [
     "Box",
     "Cylinder",
+    "Mover",
+    "Wall",
     "World",
     "WorldError",
     "load_world",
@@ -75,6 +92,29 @@ class Box:
         return local @ rot.T + np.array([self.x, self.y])
 
 
+DEFAULT_WALL_THICKNESS_M = 0.1
+
+
+@dataclass(frozen=True)
+class Wall:
+    """A straight wall segment of some thickness: the thin box whose centre line runs from (x1, y1) to
+    (x2, y2); the lidar and the robot see its two faces and its two end caps."""
+
+    x1: float
+    y1: float
+    x2: float
+    y2: float
+    thickness: float = DEFAULT_WALL_THICKNESS_M
+
+    @property
+    def length_m(self) -> float:
+        return math.hypot(self.x2 - self.x1, self.y2 - self.y1)
+
+    def as_box(self) -> Box:
+        return Box((self.x1 + self.x2) / 2, (self.y1 + self.y2) / 2, self.length_m, self.thickness,
+                   math.atan2(self.y2 - self.y1, self.x2 - self.x1))
+
+
 @dataclass(frozen=True)
 class World:
     width_m: float
@@ -82,6 +122,9 @@ class World:
     cylinders: tuple[Cylinder, ...] = ()
     boxes: tuple[Box, ...] = ()
     name: str = "world"
+    walls: tuple[Wall, ...] = ()
+    movers: tuple[Mover, ...] = ()
+    """Moving circles; not part of `segments`/`circles` (static geometry): see `mover_centres`."""
     _segments: np.ndarray = field(init=False, repr=False, compare=False)
     _circles: np.ndarray = field(init=False, repr=False, compare=False)
 
@@ -93,7 +136,7 @@ class World:
             (hw, hh, -hw, hh),
             (-hw, hh, -hw, -hh),
         ]
-        for b in self.boxes:
+        for b in self.solid_boxes:
             c = b.corners()
             for i in range(4):
                 a, e = c[i], c[(i + 1) % 4]
@@ -106,6 +149,11 @@ class World:
         object.__setattr__(self, "_circles", circ)
 
     @property
+    def solid_boxes(self) -> tuple[Box, ...]:
+        """The boxes and the walls (each wall as its thin box): every static polygon."""
+        return self.boxes + tuple(w.as_box() for w in self.walls)
+
+    @property
     def segments(self) -> np.ndarray:
         """(S, 4) wall and box-edge segments x0, y0, x1, y1 (read-only)."""
         return self._segments
@@ -116,12 +164,13 @@ class World:
         return self._circles
 
     def clearance_m(self, x: float, y: float) -> float:
-        """Distance from a point to the nearest surface (negative inside an obstacle or outside the room)."""
+        """Distance from a point to the nearest static surface (negative inside an obstacle or outside the
+        room); movers are not counted."""
         hw, hh = self.width_m / 2, self.height_m / 2
         d = min(hw - abs(x), hh - abs(y))
         for c in self.cylinders:
             d = min(d, math.hypot(x - c.x, y - c.y) - c.radius)
-        for b in self.boxes:
+        for b in self.solid_boxes:
             cs, sn = math.cos(-b.yaw), math.sin(-b.yaw)
             lx = cs * (x - b.x) - sn * (y - b.y)
             ly = sn * (x - b.x) + cs * (y - b.y)
@@ -145,6 +194,21 @@ class World:
         x, y = self.sample_free_point(rng, clearance_m)
         return x, y, float(rng.uniform(-math.pi, math.pi))
 
+    def sample_start_goal(self, rng: np.random.Generator, robot_radius_m: float,
+                          max_goal_distance_m: float = 6.0, min_goal_distance_m: float = 0.5, **kw):
+        """A start pose and a goal reachable from it at the robot's radius (sim/world/reachability.py
+        `sample_start_goal`, its keywords too), with the shortest path's length:
+        `StartGoal(start_pose, goal, path_length_m)`."""
+        from sim.world.reachability import sample_start_goal
+
+        return sample_start_goal(self, rng, robot_radius_m, max_goal_distance_m, min_goal_distance_m, **kw)
+
+    def mover_centres(self, t_s: np.ndarray) -> np.ndarray:
+        """(N, M, 3) x, y, radius of every mover at each of the N times t_s."""
+        from sim.world.movers import mover_centres
+
+        return mover_centres(self.movers, t_s)
+
     def to_toml(self) -> str:
         lines = ["[room]", f"width = {self.width_m!r}", f"height = {self.height_m!r}", ""]
         for c in self.cylinders:
@@ -152,6 +216,13 @@ class World:
         for b in self.boxes:
             lines += ["[[box]]", f"x = {b.x!r}", f"y = {b.y!r}", f"width = {b.width!r}",
                       f"height = {b.height!r}", f"yaw = {b.yaw!r}", ""]
+        for w in self.walls:
+            lines += ["[[wall]]", f"x1 = {w.x1!r}", f"y1 = {w.y1!r}", f"x2 = {w.x2!r}", f"y2 = {w.y2!r}",
+                      f"thickness = {w.thickness!r}", ""]
+        for m in self.movers:
+            path = ", ".join(f"[{x!r}, {y!r}]" for x, y in m.path)
+            lines += ["[[mover]]", f"radius = {m.radius!r}", f"speed = {m.speed!r}", f"path = [{path}]",
+                      f"loop = {'true' if m.loop else 'false'}", f"start_s = {m.start_s!r}", ""]
         return "\n".join(lines)
 
 
@@ -199,21 +270,54 @@ _TABLES = {
     "room": {"width", "height"},
     "cylinder": {"x", "y", "radius"},
     "box": {"x", "y", "width", "height", "yaw"},
+    "wall": {"x1", "y1", "x2", "y2", "thickness"},
+    "mover": {"radius", "speed", "path", "loop", "start_s"},
 }
-_OPTIONAL = {"box": {"yaw"}}
+_OPTIONAL = {"box": {"yaw": 0.0}, "wall": {"thickness": DEFAULT_WALL_THICKNESS_M},
+             "mover": {"loop": False, "start_s": 0.0}}
+_NOT_NUMBERS = {"mover": {"path", "loop"}}
+
+
+def family_names() -> tuple[str, ...]:
+    """The seeded world families a spec `NAME:SEED` names: 'random' and sim/world/families.py's."""
+    from sim.world.families import FAMILIES
+
+    return ("random", *FAMILIES)
+
+
+def family_world(name: str, seed: int) -> World:
+    """World `seed` of family `name` (WorldError naming the known families for an unknown name)."""
+    if name == "random":
+        return random_world(seed)
+    from sim.world.families import FAMILIES
+
+    if name not in FAMILIES:
+        raise WorldError(f"world spec {name}:{seed}: unknown world family {name!r} "
+                         f"(known: {', '.join(family_names())})")
+    return FAMILIES[name](seed)
+
+
+_FAMILY_SPEC = re.compile(r"^([A-Za-z_][A-Za-z0-9_-]*):(.*)$")
 
 
 def load_world(spec: str | Path) -> World:
-    """'paper', 'random' (seed 0), 'random:SEED', or the path of a TOML world file."""
+    """'paper', a family 'NAME' (seed 0) or 'NAME:SEED' (random, rooms, corridor, clutter, maze, crowd:
+    docs/worlds.md), or the path of a TOML world file."""
     s = str(spec)
     if s == "paper":
         return paper_world()
-    if s == "random" or s.startswith("random:"):
+    m = _FAMILY_SPEC.match(s)
+    if s in family_names() or (m and not Path(s).exists()):
+        name, seed_text = (s, "0") if m is None else (m.group(1), m.group(2))
+        if name not in family_names():
+            raise WorldError(f"world spec {s!r}: unknown world family {name!r} (known: {', '.join(family_names())}"
+                             f"; or 'paper', or a TOML file)")
         try:
-            seed = int(s.split(":", 1)[1]) if ":" in s else 0
+            seed = int(seed_text)
         except ValueError:
-            raise WorldError(f"world spec {s!r}: the seed after 'random:' must be an integer") from None
-        return random_world(seed)
+            raise WorldError(f"world spec {s!r}: the seed after '{name}:' must be an integer, "
+                             f"got {_short(seed_text)}") from None
+        return family_world(name, seed)
     path = Path(s)
     try:
         text = read_bounded(path, MAX_WORLD_BYTES, "MAX_WORLD_BYTES").decode("utf-8")
@@ -259,11 +363,14 @@ def parse_world(text: str, filename: str = "<world>", name: str = "world") -> Wo
         out = {}
         for k in sorted(_TABLES[table]):
             if k not in entry:
-                if k in _OPTIONAL.get(table, set()):
-                    out[k] = 0.0
+                if k in _OPTIONAL.get(table, {}):
+                    out[k] = _OPTIONAL[table][k]
                     continue
                 raise err(table, index, None, f"missing field {k!r}")
             v = entry[k]
+            if k in _NOT_NUMBERS.get(table, set()):
+                out[k] = v
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite(v):
                 raise err(table, index, k, f"must be a finite number, got {_short(v)}")
             out[k] = float(v)
@@ -292,7 +399,58 @@ def parse_world(text: str, filename: str = "<world>", name: str = "world") -> Wo
                 cylinders.append(Cylinder(f["x"], f["y"], f["radius"]))
             else:
                 boxes.append(Box(f["x"], f["y"], f["width"], f["height"], f["yaw"]))
-    return World(r["width"], r["height"], tuple(cylinders), tuple(boxes), name=name)
+    walls = [_parse_wall(fields("wall", i, e), i, hw, hh, err) for i, e in enumerate(_array(data, "wall", err))]
+    movers = [_parse_mover(fields("mover", i, e), i, hw, hh, err) for i, e in enumerate(_array(data, "mover", err))]
+    return World(r["width"], r["height"], tuple(cylinders), tuple(boxes), name=name, walls=tuple(walls),
+                 movers=tuple(movers))
+
+
+def _array(data: dict, key: str, err) -> list:
+    entries = data.get(key, [])
+    if not isinstance(entries, list):
+        raise err(key, None, None, f"must be an array of tables [[{key}]]")
+    return entries
+
+
+def _inside(x: float, y: float, hw: float, hh: float) -> bool:
+    """Inside the room or on its walls (a wall or a path may run along the room's wall)."""
+    return abs(x) <= hw + 1e-9 and abs(y) <= hh + 1e-9
+
+
+def _parse_wall(f: dict, i: int, hw: float, hh: float, err) -> Wall:
+    if f["thickness"] <= 0:
+        raise err("wall", i, "thickness", f"must be > 0, got {f['thickness']}")
+    for fx, fy in (("x1", "y1"), ("x2", "y2")):
+        if not _inside(f[fx], f[fy], hw, hh):
+            bad = fx if abs(f[fx]) > hw + 1e-9 else fy
+            raise err("wall", i, bad, f"end ({f[fx]}, {f[fy]}) lies outside the room (|x| <= {hw}, |y| <= {hh})")
+    wall = Wall(f["x1"], f["y1"], f["x2"], f["y2"], f["thickness"])
+    if wall.length_m <= 1e-9:
+        raise err("wall", i, "x2", f"zero length: (x1, y1) = (x2, y2) = ({f['x1']}, {f['y1']})")
+    return wall
+
+
+def _parse_mover(f: dict, i: int, hw: float, hh: float, err) -> Mover:
+    if f["radius"] <= 0:
+        raise err("mover", i, "radius", f"must be > 0, got {f['radius']}")
+    if f["speed"] < 0:
+        raise err("mover", i, "speed", f"must be >= 0 m/s, got {f['speed']}")
+    if not isinstance(f["loop"], bool):
+        raise err("mover", i, "loop", f"must be true or false, got {_short(f['loop'])}")
+    path = f["path"]
+    if not isinstance(path, list) or len(path) < 2:
+        got = f"{len(path)} point(s)" if isinstance(path, list) else _short(path)
+        raise err("mover", i, "path", f"must be a list of at least 2 points [[x, y], ...], got {got}")
+    points = []
+    for k, pt in enumerate(path):
+        if not (isinstance(pt, list) and len(pt) == 2 and all(
+                not isinstance(v, bool) and isinstance(v, (int, float)) and _finite(v) for v in pt)):
+            raise err("mover", i, "path", f"point {k} must be [x, y] (two finite numbers), got {_short(pt)}")
+        x, y = float(pt[0]), float(pt[1])
+        if not _inside(x, y, hw, hh):
+            raise err("mover", i, "path", f"point {k} ({x}, {y}) lies outside the room (|x| <= {hw}, |y| <= {hh})")
+        points.append((x, y))
+    return Mover(f["radius"], f["speed"], tuple(points), loop=f["loop"], start_s=f["start_s"])
 
 
 def _finite(v: int | float) -> bool:
