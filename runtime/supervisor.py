@@ -41,6 +41,9 @@ MAX_ACCEL_DT_S = 0.25
 """The acceleration limit allows the change over at most this long: after a pause the base is at rest
 (or at the last command), not at a velocity that grew while nothing was commanded."""
 MAX_CORRIDOR_TURN_RAD = math.radians(60.0)
+IN_PLACE_V_M_S = 1e-3
+"""A command slower than this is a rotation in place (or, with omega 0, a stop): it sweeps no corridor, and a
+proposal of it is sent without the linear ramp, as a stop is (`Supervisor._limited`)."""
 
 
 @dataclass(frozen=True)
@@ -181,7 +184,7 @@ def corridor_clearance_m(
     With `now_s`, each return ahead is first brought nearer by travel_m_s * (now_s - its arrival time):
     where it may be now, if the robot went at travel_m_s since it was measured (the result may be < 0).
     """
-    if abs(v_m_s) < 1e-3 or length_m <= 0:
+    if abs(v_m_s) < IN_PLACE_V_M_S or length_m <= 0:
         return math.inf
     d = rev.distance_mm
     valid = d > 0
@@ -400,14 +403,22 @@ class Supervisor:
 
     def _limited(self, command: tuple[float, float], now: float) -> tuple[float, float]:
         """`command` as it would be sent at `now`: within the speed limits and the acceleration limits
-        around the previous command."""
+        around the previous command.
+
+        An action table's in-place rotation (|v| < IN_PLACE_V_M_S) is sent with v = 0 at once, and its stop
+        (v = omega = 0) as (0, 0) at once, as the supervisor's own stop is (the base brakes by its own ramp):
+        ramped, the rotation would go out as a slower forward command, judged by the forward corridor check
+        and refused where a stop, no safer, would not be."""
         s = self.s
         v, w = command
+        in_place = abs(v) < IN_PLACE_V_M_S
         v = min(max(v, -s.max_v_m_s), s.max_v_m_s)
         w = min(max(w, -s.max_omega_rad_s), s.max_omega_rad_s)
         dt = MAX_ACCEL_DT_S if self._last_cmd_t is None else min(max(now - self._last_cmd_t, 0.0), MAX_ACCEL_DT_S)
         lv, lw = self._last_cmd
         dv, dw = s.max_accel_m_s2 * dt, s.max_alpha_rad_s2 * dt
+        if in_place:
+            return 0.0, (0.0 if w == 0.0 else min(max(w, lw - dw), lw + dw))
         v = min(max(v, lv - dv), lv + dv)
         w = min(max(w, lw - dw), lw + dw)
         return v, w

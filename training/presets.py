@@ -12,6 +12,8 @@ Presets:
   loss, 3-step returns, reward scaling, larger batch and learning rate, several envs in parallel).
 - `robust`: `fast` plus domain randomisation of the lidar and the base, for the real device.
 - `dqfd`: `fast` seeded with demonstrations of the DWA controller (Deep Q-learning from Demonstrations).
+- `indoor`: `dqfd` with an action table beyond the paper's (ACTION_TABLES["indoor15"]: in-place rotation, a
+  slower speed and a stop), taught by dwa2; chosen by measurement (docs/training.md, "Action tables").
 """
 
 from __future__ import annotations
@@ -25,7 +27,20 @@ from runtime.contract import DECISION_WINDOWS
 from runtime.lidar.profiles import PROFILES
 from training.baselines import BASELINES
 
-__all__ = ["PaperPreset", "FastPreset", "RobustPreset", "DqfdPreset", "PRESETS", "get_preset", "preset_from_dict"]
+__all__ = ["PaperPreset", "FastPreset", "RobustPreset", "DqfdPreset", "IndoorPreset", "PRESETS", "ACTION_TABLES",
+           "get_preset", "preset_from_dict"]
+
+ACTION_TABLES: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
+    "paper5": ((0.3,) * 5, (1.5, 0.75, 0.0, -0.75, -1.5)),
+    "rot8": ((0.3,) * 5 + (0.0,) * 3, (1.5, 0.75, 0.0, -0.75, -1.5, 1.5, 0.0, -1.5)),
+    "grid9": ((0.3,) * 3 + (0.15,) * 3 + (0.0,) * 3, (1.5, 0.0, -1.5) * 3),
+    "indoor15": ((0.3,) * 5 + (0.15,) * 5 + (0.0,) * 5, (1.5, 0.75, 0.0, -0.75, -1.5) * 3),
+}
+"""(v_m_s, omega_rad_s) of the candidate action tables measured in docs/training.md ("Action tables"): the paper's
+five; the paper's plus two rotations in place and a stop; v in {0.3, 0.15, 0} x omega in {1.5, 0, -1.5}; and the
+same speeds x the paper's five turn rates. A v = 0 entry is a rotation in place, (0, 0) a stop (runtime/supervisor.py
+sends both at once). Every rate is within the Kobuki's limits (runtime/body.py: 0.7 m/s, 3.0 rad/s) and the
+supervisor's defaults (0.5 m/s, 2.0 rad/s)."""
 
 
 @dataclass(frozen=True)
@@ -309,8 +324,26 @@ class DqfdPreset(FastPreset):
     """100 episodes per world per evaluation: the best checkpoint is chosen on less noise."""
 
 
+@dataclass(frozen=True)
+class IndoorPreset(DqfdPreset):
+    """`dqfd` with an action table that can rotate in place, slow down and stop (issue 14), taught by dwa2.
+
+    The same network shape apart from the output size (one Q-value per action); the contract carries the
+    table. The paper's robot could not turn in place; the Kobuki can, and the paper table's early collisions
+    (goal behind the robot, an obstacle 0.5-0.7 m away) are what the slower and in-place actions avoid."""
+
+    name: str = "indoor"
+    """Preset name."""
+    v_m_s: tuple[float, ...] = ACTION_TABLES["indoor15"][0]
+    """0.3, 0.15 and 0 m/s (rotation in place; with omega 0 a stop), each with every turn rate below."""
+    omega_rad_s: tuple[float, ...] = ACTION_TABLES["indoor15"][1]
+    """The paper's five turn rates at each speed (the TurtleBot DQN table, docs/paper.md)."""
+    demo_policy: str = "dwa2"
+    """The two-stage DWA over the same table (training/baselines.py), the strongest classical controller here."""
+
+
 PRESETS: dict[str, type[PaperPreset]] = {"paper": PaperPreset, "fast": FastPreset, "robust": RobustPreset,
-                                         "dqfd": DqfdPreset}
+                                         "dqfd": DqfdPreset, "indoor": IndoorPreset}
 
 
 def get_preset(name: str, **overrides: Any) -> PaperPreset:
