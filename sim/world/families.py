@@ -25,7 +25,8 @@ WALL_T_M = 0.1
 DOOR_M = (0.75, 1.0)
 """rooms: a doorway's clear width (between the two wall ends)."""
 CORRIDOR_M = (1.0, 2.0)
-OFFICE_DOOR_M = (0.8, 1.0)
+OFFICE_DOOR_M = (0.8, 0.95)
+"""corridor: an office's door (narrower than any corridor, 1.0-2.0 m, so the two never read alike)."""
 CLUTTER_GAP_M = ROBOT_WIDTH_M + 0.15
 """clutter: the narrowest gap between two obstacles, or an obstacle and a wall it does not touch."""
 MAZE_PASSAGE_M = (0.7, 1.0)
@@ -179,7 +180,7 @@ def rooms_world(seed: int) -> World:
 def corridor_world(seed: int) -> World:
     """An office: a corridor along the floor and 1-2 corridors off it (up, down or both: T and + junctions,
     an L corner where the main corridor ends at one), each 1.0-2.0 m wide between the walls' faces; the
-    offices between them walled off, each wall towards a corridor with a door 0.8-1.0 m wide (a side
+    offices between them walled off, each wall towards a corridor with a door 0.8-0.95 m wide (a side
     opening), every office reachable."""
     rng = np.random.default_rng([seed, 2])
     t = WALL_T_M
@@ -316,14 +317,14 @@ def clutter_world(seed: int) -> World:
 # --- maze: a perfect maze of thin walls -----------------------------------------------------------------
 
 def maze_world(seed: int) -> World:
-    """A maze of thin walls (0.05-0.1 m) on a grid of 4-7 x 4-6 cells, passages 0.7-1.0 m between wall faces:
+    """A maze of thin walls (0.05-0.1 m) on a grid of 5-8 x 5-7 cells, passages 0.7-1.0 m between wall faces:
     a perfect maze (one path between any two cells), so every interior wall is attached, through others,
     to the room's walls."""
     rng = np.random.default_rng([seed, 4])
     t = float(rng.uniform(0.05, 0.1))
     passage = float(rng.uniform(MAZE_PASSAGE_M[0] + 0.01, MAZE_PASSAGE_M[1] - 0.01))
     cell = passage + t
-    cols, rows = int(rng.integers(4, 8)), int(rng.integers(4, 7))
+    cols, rows = int(rng.integers(5, 9)), int(rng.integers(5, 8))
     w, h = cols * cell, rows * cell
     # walls between cells: east[c][r] (between (c, r) and (c+1, r)), north[c][r] (between (c, r) and (c, r+1))
     east = np.ones((cols - 1, rows), dtype=bool)
@@ -346,6 +347,9 @@ def maze_world(seed: int) -> World:
         seen[nc, nr] = True
         stack.append((nc, nr))
     x0, y0 = -w / 2, -h / 2
+    # the room's walls (no thickness) t/2 inside the outer cells' edges: the outer passages are as wide as
+    # the inner ones (cell - t)
+    hw, hh = (w - t) / 2, (h - t) / 2
     walls: list[Wall] = []
 
     def runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -360,16 +364,15 @@ def maze_world(seed: int) -> World:
 
     for c in range(cols - 1):  # vertical walls at x = x0 + (c + 1) * cell, over rows
         for a, b in runs(east[c]):
-            ya = y0 + a * cell - (t / 2 if a > 0 else 0.0)
-            yb = y0 + b * cell + (t / 2 if b < rows else 0.0)
+            ya = y0 + a * cell - t / 2 if a > 0 else -hh  # through the junction, or to the room's wall
+            yb = y0 + b * cell + t / 2 if b < rows else hh
             walls.append(Wall(x0 + (c + 1) * cell, ya, x0 + (c + 1) * cell, yb, t))
     for r in range(rows - 1):
         for a, b in runs(north[:, r]):
-            xa = x0 + a * cell - (t / 2 if a > 0 else 0.0)
-            xb = x0 + b * cell + (t / 2 if b < cols else 0.0)
+            xa = x0 + a * cell - t / 2 if a > 0 else -hw
+            xb = x0 + b * cell + t / 2 if b < cols else hw
             walls.append(Wall(xa, y0 + (r + 1) * cell, xb, y0 + (r + 1) * cell, t))
-    # the room's walls: inset by t/2 so the outer passages are as wide as the inner ones
-    return World(w + t, h + t, walls=tuple(walls), name=f"maze:{seed}")
+    return World(w - t, h - t, walls=tuple(walls), name=f"maze:{seed}")
 
 
 # --- crowd: movers ----------------------------------------------------------------------------------------
@@ -434,3 +437,63 @@ FAMILIES: dict[str, Callable[[int], World]] = {
     "maze": maze_world,
     "crowd": crowd_world,
 }
+
+
+def draw_world(ax, world: World, t_s: float = 0.0) -> None:
+    """Draw a world on a matplotlib axis: the room, its walls, boxes and cylinders, each mover where it is at
+    t_s with its path dashed (matplotlib, the sim extra)."""
+    import matplotlib.patches as mpatches
+
+    hw, hh = world.width_m / 2, world.height_m / 2
+    ax.add_patch(mpatches.Rectangle((-hw, -hh), world.width_m, world.height_m, fill=False, lw=1.5))
+    for c in world.cylinders:
+        ax.add_patch(mpatches.Circle((c.x, c.y), c.radius, color="0.4"))
+    for b in world.boxes:
+        ax.add_patch(mpatches.Polygon(b.corners(), closed=True, color="0.55"))
+    for w in world.walls:
+        ax.add_patch(mpatches.Polygon(w.as_box().corners(), closed=True, color="0.15"))
+    for m in world.movers:
+        pts = np.array(list(m.path) + ([m.path[0]] if m.loop else []))
+        ax.plot(pts[:, 0], pts[:, 1], "--", color="tab:purple", lw=0.8)
+        x, y = m.position_at(t_s)
+        ax.add_patch(mpatches.Circle((x, y), m.radius, color="tab:purple", alpha=0.6))
+    ax.set_xlim(-hw - 0.1, hw + 0.1)
+    ax.set_ylim(-hh - 0.1, hh + 0.1)
+    ax.set_aspect("equal")
+
+
+def _render(out_dir: str, seeds: list[int]) -> None:
+    """docs/worlds/NAME.png: each family's worlds of these seeds, with one reachable start-goal pair each."""
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, make in FAMILIES.items():
+        fig, axes = plt.subplots(1, len(seeds), figsize=(4.6 * len(seeds), 4.2), squeeze=False)
+        for ax, seed in zip(axes[0], seeds, strict=True):
+            world = make(seed)
+            draw_world(ax, world)
+            sg = world.sample_start_goal(np.random.default_rng(seed), ROBOT_RADIUS_M)
+            ax.plot(*sg.start_pose[:2], "o", color="tab:blue")
+            ax.plot(*sg.goal, "*", color="tab:green", ms=12)
+            ax.set_title(f"{world.name}  ({world.width_m:.1f} x {world.height_m:.1f} m; "
+                         f"path {sg.path_length_m:.1f} m)", fontsize=9)
+        fig.tight_layout()
+        fig.savefig(out / f"{name}.png", dpi=90)
+        plt.close(fig)
+        print(out / f"{name}.png")
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(description="Render each world family to PNG (docs/worlds/).")
+    ap.add_argument("--out", default="docs/worlds")
+    ap.add_argument("--seeds", default="1,2,3")
+    a = ap.parse_args()
+    _render(a.out, [int(s) for s in a.seeds.split(",")])
