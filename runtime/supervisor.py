@@ -9,7 +9,8 @@ revolutions, `watch`); `decide` checks them all on a decision. After a too_close
 corridor is clear (`shield_overrides`).
 
 A decision first applies the limits to the proposal (|v| <= max_v, |omega| <= max_omega, and the
-acceleration limits relative to the previous command), then judges the command as it will be sent: its
+acceleration limits relative to the previous command; a rotation in place or a stop of the action table, v = 0,
+goes out with v = 0 at once, as a stop does), then judges the command as it will be sent: its
 corridor must be clear for its stopping distance (`StoppingModel`: the standstill clearance, plus the way
 the robot covers while the command stands until a stop could replace it, plus the base's braking distance).
 A stop is zero velocity, sent at once (no deceleration ramp: the base ramps by itself). Each stop is logged
