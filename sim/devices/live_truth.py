@@ -3,7 +3,9 @@
 Served by the runtime's own live view (runtime/flight/live.py LiveServer), on three channels:
 
   /sim/scene   foxglove.SceneUpdate     the world in frame `world`: each wall and box a cube, each cylinder a
-                                        cylinder (latched: a client that subscribes later gets it at once)
+                                        cylinder (latched: a client that subscribes later gets it at once);
+                                        in a world with movers, a second entity with each mover a cylinder
+                                        where it is, republished (with the world) at the pose's rate
   /sim/pose    foxglove.PoseInFrame     the robot's true pose in `world`
   /tf          foxglove.FrameTransform  world -> sim_base_link (the true pose)
   /tf_static   foxglove.FrameTransform  world -> odom: the start pose, where a daemon started against this
@@ -35,6 +37,7 @@ OBSTACLE_HEIGHT_M = 0.5
 """Drawn height of walls, boxes and cylinders (the simulator is 2-D)."""
 WALL_RGBA = {"r": 0.55, "g": 0.55, "b": 0.6, "a": 1.0}
 OBSTACLE_RGBA = {"r": 0.85, "g": 0.45, "b": 0.2, "a": 1.0}
+MOVER_RGBA = {"r": 0.55, "g": 0.3, "b": 0.75, "a": 0.9}
 
 _POSE = SCHEMAS["foxglove.PoseInFrame"]["properties"]["pose"]
 _TIME = SCHEMAS["foxglove.PoseInFrame"]["properties"]["timestamp"]
@@ -65,7 +68,7 @@ _ENTITY_PROPS = {
     "lines": _ARRAY, "triangles": _ARRAY, "texts": _ARRAY, "models": _ARRAY,
 }
 SCENE_UPDATE = {"type": "object", "title": "foxglove.SceneUpdate",
-                "description": "the simulated world: walls and boxes as cubes, cylinders as cylinders",
+                "description": "the simulated world: walls and boxes as cubes, cylinders and movers as cylinders",
                 "properties": {"deletions": _ARRAY, "entities": {"type": "array", "items": {
                     "type": "object", "title": "foxglove.SceneEntity", "properties": _ENTITY_PROPS,
                     "required": list(_ENTITY_PROPS)}}},
@@ -92,8 +95,10 @@ def _dumps(obj: Any) -> bytes:
     return json.dumps(obj, separators=(",", ":")).encode()
 
 
-def scene_update(world, t_ns: int) -> dict[str, Any]:
-    """One SceneUpdate of `world` (sim/world/world.py World): one entity holding every wall, box and cylinder."""
+def scene_update(world, t_ns: int, t_s: float = 0.0) -> dict[str, Any]:
+    """One SceneUpdate of `world` (sim/world/world.py World): one entity holding every wall, box and cylinder,
+    and where the world has movers a second one, `movers:NAME`, with each mover where it is at simulation
+    time t_s."""
     h = OBSTACLE_HEIGHT_M
     hw, hh, t = world.width_m / 2, world.height_m / 2, WALL_THICKNESS_M
     walls = [((0.0, -hh - t / 2), (world.width_m + 2 * t, t)), ((0.0, hh + t / 2), (world.width_m + 2 * t, t)),
@@ -102,13 +107,24 @@ def scene_update(world, t_ns: int) -> dict[str, Any]:
              for (cx, cy), (sx, sy) in walls]
     cubes += [{"pose": _pose(b.x, b.y, h / 2, b.yaw), "size": {"x": b.width, "y": b.height, "z": h},
                "color": OBSTACLE_RGBA} for b in world.boxes]
+    cubes += [{"pose": _pose(b.x, b.y, h / 2, b.yaw), "size": {"x": b.width, "y": b.height, "z": h},
+               "color": WALL_RGBA} for b in (w.as_box() for w in world.walls)]
     cylinders = [{"pose": _pose(c.x, c.y, h / 2, 0.0), "size": {"x": 2 * c.radius, "y": 2 * c.radius, "z": h},
                   "bottom_scale": 1.0, "top_scale": 1.0, "color": OBSTACLE_RGBA} for c in world.cylinders]
-    entity = {"timestamp": _stamp(t_ns), "frame_id": FRAME_WORLD, "id": f"world:{world.name}",
-              "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
-              "metadata": [{"key": "world", "value": world.name}], "arrows": [], "cubes": cubes, "spheres": [],
-              "cylinders": cylinders, "lines": [], "triangles": [], "texts": [], "models": []}
-    return {"deletions": [], "entities": [entity]}
+    entities = [_entity(f"world:{world.name}", world.name, t_ns, cubes, cylinders)]
+    if world.movers:
+        movers = [{"pose": _pose(x, y, h / 2, 0.0), "size": {"x": 2 * m.radius, "y": 2 * m.radius, "z": h},
+                   "bottom_scale": 1.0, "top_scale": 1.0, "color": MOVER_RGBA}
+                  for m in world.movers for x, y in (m.position_at(t_s),)]
+        entities.append(_entity(f"movers:{world.name}", world.name, t_ns, [], movers))
+    return {"deletions": [], "entities": entities}
+
+
+def _entity(eid: str, world_name: str, t_ns: int, cubes: list, cylinders: list) -> dict[str, Any]:
+    return {"timestamp": _stamp(t_ns), "frame_id": FRAME_WORLD, "id": eid, "lifetime": {"sec": 0, "nsec": 0},
+            "frame_locked": False, "metadata": [{"key": "world", "value": world_name}], "arrows": [],
+            "cubes": cubes, "spheres": [], "cylinders": cylinders, "lines": [], "triangles": [], "texts": [],
+            "models": []}
 
 
 class TruthView:
@@ -142,6 +158,9 @@ class TruthView:
         self.server.publish(T_TF, lambda: _dumps({
             "timestamp": _stamp(now_ns), "parent_frame_id": FRAME_WORLD, "child_frame_id": FRAME_SIM_BASE,
             "translation": pose["position"], "rotation": pose["orientation"]}))
+        if self.world.movers:  # the whole scene, so the latched message stays complete for a late client
+            t_s = float(sim.t_s)
+            self.server.publish(T_SCENE, lambda: _dumps(scene_update(self.world, now_ns, t_s)))
 
     def close(self) -> None:
         self.server.close()

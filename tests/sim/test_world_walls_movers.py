@@ -237,3 +237,20 @@ def test_emulate_starts_in_a_maze():
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert "lidar" in json.loads(out.stdout.splitlines()[0])
+
+
+def test_the_live_scene_draws_walls_and_movers_where_they_are():
+    from sim.devices.live_truth import MOVER_RGBA, SCENE_UPDATE, WALL_RGBA, scene_update
+    from tests.runtime.test_live import check_schema
+
+    w = parse_world(GOOD, "w.toml", name="w")
+    msg = scene_update(w, 123, t_s=2.0)
+    check_schema(msg, SCENE_UPDATE)
+    world, movers = msg["entities"]
+    walls = [c for c in world["cubes"] if c["color"] == WALL_RGBA][4:]  # after the room's four
+    assert [(c["pose"]["position"]["x"], c["pose"]["position"]["y"], c["size"]["x"], c["size"]["y"])
+            for c in walls] == [(0.0, -0.5, 3.0, 0.1), (1.75, 1.0, 1.5, 0.2)]
+    got = [(c["pose"]["position"]["x"], c["pose"]["position"]["y"]) for c in movers["cylinders"]]
+    assert got == [tuple(m.position_at(2.0)) for m in w.movers]
+    assert all(c["color"] == MOVER_RGBA for c in movers["cylinders"])
+    assert len(scene_update(World(4.0, 4.0), 1)["entities"]) == 1  # no movers: the world alone, as before
