@@ -128,30 +128,34 @@ class Assembler:
         self.windows: list[Completed] = []
         """Decision windows closed since the caller last took them (window mode only)."""
         self.set_window(window)
+        self.reset()
 
     def _buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         c = self.capacity
         return np.empty(c), np.empty(c), np.empty(c, dtype=np.int16), np.empty(c)
 
     def set_window(self, window: FovWindow | None) -> None:
-        """Close decision windows of `window` from now on (None or a full window: revolutions only); drops the
-        revolution in progress."""
+        """Close decision windows of `window` from now on (None or a full window: revolutions only); the
+        revolution in progress goes on (the first window is the one that begins at the next close)."""
         self.window = None if window is None or window.full else window
         self._closer = None if self.window is None else WindowCloser(self.window)
         self._prev = self._buffers() if self.window is not None else None
         self._min_fov_samples = 0 if self.window is None else int(
             self.settings.min_samples_per_revolution * self.window.span_deg / 360.0)
-        self.reset()
+        self._forget_windows()
 
-    def reset(self) -> None:
-        """Drop the revolution in progress: the next one starts at the next start flag."""
-        self._restart(started=False)
-        self._last_angle: float | None = None
+    def _forget_windows(self) -> None:
         self._prev_n = 0
         self._prev_close: int | None = None
         """Where the window in progress began in the previous revolution's buffers (None: no window began in
         the revolution before, or it was refused)."""
         self._cur_close: int | None = None
+
+    def reset(self) -> None:
+        """Drop the revolution in progress: the next one starts at the next start flag."""
+        self._restart(started=False)
+        self._last_angle: float | None = None
+        self._forget_windows()
         if self._closer is not None:
             self._closer.reset()
 

@@ -287,7 +287,8 @@ class LidarReader:
 
     def set_decision_window(self, window: FovWindow | None) -> None:
         """Publish decision windows of `window` (a "fov" contract) instead of revolutions, from the reader
-        thread's next block on (None or a full window: revolutions)."""
+        thread's next block on (None or a full window: revolutions). Revolutions are still published until
+        the first window is (one or two revolutions later), so the switch leaves no gap in the data."""
         self._window_asked = (None if window is None or window.full else window,)
 
     @property
@@ -622,7 +623,7 @@ class LidarReader:
                 self.skipped += 1
             newest = c.revolution
         if newest is not None:
-            if self._window is None:
+            if self._window is None or not self.windows["published"]:  # until the first window: no gap
                 self._publish(newest)
         elif done[-1].revolution is None:
             self._transition(LidarState.CORRUPT, done[-1].why)

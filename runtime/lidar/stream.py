@@ -83,8 +83,8 @@ class ScanStream:
         self.configure(setup or assumed_setup(settings), decoder or LegacyScanDecoder())
 
     def set_window(self, window: FovWindow | None) -> None:
-        """Close decision windows of `window` from now on (None: revolutions only); drops the revolution in
-        progress. Kept across a change of setup."""
+        """Close decision windows of `window` from now on (None: revolutions only); the revolution in progress
+        goes on. Kept across a change of setup."""
         self.window = window
         self.assembler.set_window(window)
 

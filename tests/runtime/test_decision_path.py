@@ -151,7 +151,9 @@ def test_a_fov_contract_decides_on_windows_half_a_revolution_old(tmp_path):
         code = r.finish()
     assert code == EXIT_OK
     lidar = r.daemon.report()["lidar"]
-    assert lidar["decision_window"] == "fov" and lidar["windows"]["published"] >= 7  # the first: a revolution
+    # revolutions until the first window (one or two), then windows
+    assert lidar["decision_window"] == "fov" and lidar["windows"]["published"] >= 5
+    assert "stale_scan" not in r.daemon.supervisor.stops_by_reason  # the switch to windows left no gap
     # (the first decision is on the revolution published before the daemon went live: older)
     assert lidar["data_age_revolutions"]["p50"] < 0.6
     assert {c[3] for c in r.commands("velocity")[1:]} == {"lidar-reader"}

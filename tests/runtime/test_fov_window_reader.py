@@ -67,7 +67,7 @@ def test_without_a_window_the_stream_completes_revolutions_only():
     assert wins == []
     stream.set_window(FovWindow.for_spec(SPEC.__class__(fov_deg=360.0, n_bins=360), 0.0))  # a full window
     revs, wins = feed(stream, *revolutions(3))
-    assert len(revs) == 2 and wins == []
+    assert len(revs) == 3 and wins == []  # the revolution in progress went on
 
 
 @pytest.mark.parametrize("mount", [0.0, 90.0, 180.0, -45.0])
@@ -181,7 +181,7 @@ def test_the_reader_publishes_windows_once_asked_and_counts_them():
 
             def on_publish(upd):
                 got.append(upd)
-                if len(got) >= 4:
+                if r.windows["published"] >= 4:
                     published.set()
 
             r.set_on_publish(on_publish)
@@ -192,10 +192,16 @@ def test_the_reader_publishes_windows_once_asked_and_counts_them():
             r.close()
     assert r.decision_window is window and stats["decision_window"] == "fov"
     assert stats["windows"]["published"] >= 4
-    for upd in got[1:]:
+    # revolutions (ending at the start flag) until the first window, with no gap between; then windows only
+    def is_window(upd):
+        return (window.close_at_deg - upd.revolution.angle_deg[-1]) % 360.0 < 15.0
+    kinds = [is_window(u) for u in got]
+    first = kinds.index(True)
+    assert first <= 3 and not any(kinds[:first]) and all(kinds[first:])
+    assert all(b.t_published_s - a.t_published_s < 2.5 * r.revolution_period_s for a, b in zip(got, got[1:]))
+    for upd in got[first:]:
         rev = upd.revolution
         # a window ends just short of the close threshold and holds a whole turn of samples
-        assert (window.close_at_deg - rev.angle_deg[-1]) % 360.0 < 15.0
         assert window.contains(rev.angle_deg).sum() > 0.3 * len(rev)
         assert rev.t_s.max() <= rev.t_complete_s <= upd.t_published_s <= time.monotonic()
     seqs = [u.seq for u in got]
