@@ -24,7 +24,7 @@ or 'mix' (the paper room or a fresh arena, per episode); the indoor families ali
 world, 'rooms' a fresh one every episode (corridor, clutter, maze, crowd too; docs/worlds.md). In a world with
 walls or movers the start and goal come from `World.sample_start_goal`: the goal reachable at the robot's
 radius (a grid path search, sim/world/reachability.py), up to 6 m away, often behind a wall; info's
-`shortest_path_m` is that path's length (NaN elsewhere). Training arenas are drawn with seeds below
+`shortest_path_m` is that path's length (there only). Training arenas are drawn with seeds below
 2**32; with `arena_seed_base` set (evaluation), the arena of an episode reset with seed s is
 `random_world(arena_seed_base + s)`, so evaluation arenas are unseen by construction when the base is
 >= 2**32 (EVAL_ARENA_SEED_BASE).
@@ -368,14 +368,14 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
 
     def _info(self, *, collision: bool, collision_mover: bool = False) -> dict[str, Any]:
         assert self.sim is not None and self.world is not None
-        return {
+        extra = {"shortest_path_m": float(self.shortest_path_m)} if math.isfinite(self.shortest_path_m) else {}
+        return extra | {
             "pose": np.asarray(self.sim.pose, dtype=np.float64),
             "goal": np.asarray(self.goal, dtype=np.float64),
             "goals_reached": self.goals_reached,
             "is_success": self.goals_reached > 0,
             "collision": bool(collision),
             "collision_mover": bool(collision_mover),
-            "shortest_path_m": float(self.shortest_path_m),
             "distance_m": float(self.sim.distance_to(self.goal)),
             "path_length_m": float(self.path_length_m),
             "start_goal_distance_m": float(self.start_goal_distance_m),

@@ -181,7 +181,8 @@ def corridor_world(seed: int) -> World:
     """An office: a corridor along the floor and 1-2 corridors off it (up, down or both: T and + junctions,
     an L corner where the main corridor ends at one), each 1.0-2.0 m wide between the walls' faces; the
     offices between them walled off, each wall towards a corridor with a door 0.8-0.95 m wide (a side
-    opening), every office reachable."""
+    opening), every office reachable; a large office (one rectangle >= 3.6 m along) most often divided in two, a door of
+    the same width between them."""
     rng = np.random.default_rng([seed, 2])
     t = WALL_T_M
     width, height = float(rng.uniform(8.0, 12.0)), float(rng.uniform(6.0, 9.0))
@@ -259,6 +260,32 @@ def corridor_world(seed: int) -> World:
             doors.append(_Door(hor, line, d0, d0 + dw))
             has_door.add(office)
         walls += _line_walls(hor, line, lo, hi, gaps, t)
+    missing = set(range(n_off)) - has_door
+    if missing:
+        raise RuntimeError(f"corridor:{seed}: offices {sorted(missing)} without a door")  # never: tested
+    # a large office of one cell (>= 3.6 m along) divided in two, a door between them
+    cells_of = [sum(label[i][j] == k for i in range(nx) for j in range(ny)) for k in range(n_off)]
+    for i in range(nx):
+        for j in range(ny):
+            if is_c[i][j] or cells_of[label[i][j]] != 1:
+                continue
+            x0, x1, y0, y1 = cx[i], cx[i + 1], cy[j], cy[j + 1]
+            vertical = x1 - x0 >= y1 - y0  # a wall across the long side
+            lo, hi = (x0, x1) if vertical else (y0, y1)
+            a0, a1 = (y0, y1) if vertical else (x0, x1)
+            if hi - lo < 3.6 or a1 - a0 < 1.6 or rng.random() < 0.3:
+                continue
+            for _try in range(10):
+                c = float(rng.uniform(lo + 1.5, hi - 1.5))
+                if all(not (d.horizontal == vertical and d.lo - 0.3 < c < d.hi + 0.3
+                            and min(abs(d.at - a0), abs(d.at - a1)) <= t) for d in doors):
+                    break
+            else:
+                continue
+            dw = float(rng.uniform(*OFFICE_DOOR_M))
+            d0 = float(rng.uniform(a0 + 0.3, a1 - 0.3 - dw))
+            doors.append(_Door(not vertical, c, d0, d0 + dw))
+            walls += _line_walls(not vertical, c, a0, a1, [(d0, d0 + dw)], t)
     regions = [(cx[i], cy[j], cx[i + 1], cy[j + 1]) for i in range(nx) for j in range(ny)]
     lay = _Layout(width, height, walls, [], regions, doors)
     world = _world(lay, f"corridor:{seed}")

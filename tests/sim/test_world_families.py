@@ -190,3 +190,20 @@ def test_crowd_worlds_start_clear_of_every_movers_path():
         for m in w.movers:
             p = m.position(t)
             assert np.min(np.hypot(p[:, 0] - x, p[:, 1] - y)) >= R + m.radius + 0.3 - 1e-9
+
+
+def test_the_env_takes_a_family_like_random():
+    """'maze' draws a fresh maze every episode, 'maze:3' keeps one; starts and goals are reachable."""
+    from training.env import LidarNavEnv
+    from training.presets import PaperPreset
+
+    fresh = LidarNavEnv("maze", PaperPreset(), one_goal=True)
+    names = {fresh.reset(seed=s)[1]["world"] for s in range(3)}
+    assert len(names) == 3 and all(n.startswith("maze:") for n in names)
+    fixed = LidarNavEnv("maze:3", PaperPreset(), one_goal=True)
+    for s in range(2):
+        _, info = fixed.reset(seed=s)
+        assert info["world"] == "maze:3"
+        start, goal = fixed.start_pose, tuple(info["goal"])
+        assert info["shortest_path_m"] == pytest.approx(shortest_path_m(fixed.world, start[:2], goal, R))
+    assert fresh.reset(seed=1)[1]["world"] == LidarNavEnv("maze", PaperPreset()).reset(seed=1)[1]["world"]
