@@ -21,13 +21,13 @@ learns that a covered lens, or nothing in range, is open space to drive through.
 
 Worlds: 'paper', a TOML path, 'random:SEED' (one fixed arena), 'random' (a fresh arena every episode)
 or 'mix' (the paper room or a fresh arena, per episode); the indoor families alike: 'rooms:SEED' one fixed
-world, 'rooms' a fresh one every episode (corridor, clutter, maze, crowd too; docs/worlds.md). In a world with
-walls or movers the start and goal come from `World.sample_start_goal`: the goal reachable at the robot's
-radius (a grid path search, sim/world/reachability.py), up to 6 m away, often behind a wall; info's
-`shortest_path_m` is that path's length (there only). Training arenas are drawn with seeds below
-2**32; with `arena_seed_base` set (evaluation), the arena of an episode reset with seed s is
-`random_world(arena_seed_base + s)`, so evaluation arenas are unseen by construction when the base is
->= 2**32 (EVAL_ARENA_SEED_BASE).
+world, 'rooms' a fresh one every episode (corridor, clutter, maze, crowd too; docs/worlds.md). In a world
+of these families, or any with walls or movers, the start and goal come from `World.sample_start_goal`: the
+goal reachable at the robot's radius (a grid path search, sim/world/reachability.py), up to 6 m away, often
+behind a wall; info's `shortest_path_m` is that path's length (there only). Training arenas are drawn
+with seeds below 2**32; with `arena_seed_base` set (evaluation), the arena of an episode reset with seed s
+is `random_world(arena_seed_base + s)` (for a family F, world F:(arena_seed_base + s)), so evaluation arenas
+are unseen by construction when the base is >= 2**32 (EVAL_ARENA_SEED_BASE).
 """
 
 from __future__ import annotations
@@ -184,8 +184,10 @@ class LidarNavEnv(gym.Env[np.ndarray, np.int64]):
         return family_world(self._fresh_family, int(self.np_random.integers(TRAIN_ARENA_SEEDS)))
 
     def _walled(self) -> bool:
-        """Starts and goals drawn by reachability (a world with walls or movers), not by clearance alone."""
-        return self.world is not None and bool(self.world.walls or self.world.movers)
+        """Starts and goals drawn by reachability (a world with walls or movers, or of an indoor family:
+        clutter has neither), not by clearance alone as in the paper room and the random arenas."""
+        w = self.world
+        return w is not None and bool(w.walls or w.movers or w.name.split(":")[0] in family_names()[1:])
 
     def _lidar_options(self) -> tuple[LidarOptions, float]:
         """Per-episode lidar options and action latency (s) from the preset's randomisation ranges."""
