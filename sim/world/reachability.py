@@ -12,6 +12,7 @@ of its Euclidean length (8 moves: up to 8 %).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -67,8 +68,10 @@ def static_clearance(world: World, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return d
 
 
+@functools.lru_cache(maxsize=16)
 def occupancy(world: World, robot_radius_m: float, res_m: float = DEFAULT_RES_M) -> Grid:
-    """The free cells for a robot of this radius (static geometry only)."""
+    """The free cells for a robot of this radius (static geometry only; read-only, kept for the last 16
+    worlds: an episode's start, goal and next goals share one)."""
     nx = int(math.floor(world.width_m / res_m)) + 1
     ny = int(math.floor(world.height_m / res_m)) + 1
     x0 = -(nx - 1) * res_m / 2
@@ -76,7 +79,9 @@ def occupancy(world: World, robot_radius_m: float, res_m: float = DEFAULT_RES_M)
     xs = x0 + np.arange(nx) * res_m
     ys = y0 + np.arange(ny) * res_m
     gx, gy = np.meshgrid(xs, ys)
-    return Grid(static_clearance(world, gx, gy) >= robot_radius_m + res_m / 2, x0, y0, res_m)
+    free = static_clearance(world, gx, gy) >= robot_radius_m + res_m / 2
+    free.setflags(write=False)
+    return Grid(free, x0, y0, res_m)
 
 
 _MOVES: list[tuple[int, int, float, tuple[tuple[int, int], ...]]] = []
