@@ -255,15 +255,12 @@ def plot_trajectory(result: ClosedLoopResult, world, out_png: Path, title: str =
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Circle, Polygon, Rectangle
+    from matplotlib.patches import Circle
+
+    from sim.world.draw import draw_world
 
     fig, ax = plt.subplots(figsize=(6, 6 * world.height_m / world.width_m))
-    ax.add_patch(Rectangle((-world.width_m / 2, -world.height_m / 2), world.width_m, world.height_m,
-                           fill=False, lw=2, color="k"))
-    for c in world.cylinders:
-        ax.add_patch(Circle((c.x, c.y), c.radius, color="0.4"))
-    for b in world.boxes:
-        ax.add_patch(Polygon(b.corners(), closed=True, color="0.4"))
+    draw_world(ax, world)
     gt = result.truth
     ax.plot(gt.x, gt.y, "-", color="tab:blue", lw=1.5, label="true trajectory")
     if gt.x:

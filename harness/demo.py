@@ -55,7 +55,8 @@ def _pose(text: str) -> tuple[float, float, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="make demo ARGS=...", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--world", default="paper", help="paper | random:SEED | FILE.toml")
+    ap.add_argument("--world", default="paper",
+                    help="paper | random:SEED | rooms|corridor|clutter|maze|crowd:SEED | FILE.toml")
     ap.add_argument("--model", default=str(DEFAULT_MODEL))
     ap.add_argument("--pose", type=_pose, default=(-1.4, -1.4, math.pi / 4), help="start pose X,Y,YAW (world)")
     ap.add_argument("--goals", type=_xy, nargs="+", default=[_xy(g) for g in DEFAULT_GOALS],
@@ -188,7 +189,9 @@ def _plot_scan(world, pose, rev: np.ndarray, png: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Circle, Polygon, Rectangle
+    from matplotlib.patches import Circle
+
+    from sim.world.draw import draw_world
 
     x, y, yaw = pose
     valid = rev[:, 2] > 0
@@ -196,11 +199,7 @@ def _plot_scan(world, pose, rev: np.ndarray, png: Path) -> None:
     px = x + rev[valid, 2] / 1000 * np.cos(ang)
     py = y + rev[valid, 2] / 1000 * np.sin(ang)
     fig, ax = plt.subplots(figsize=(6, 6))
-    ax.add_patch(Rectangle((-world.width_m / 2, -world.height_m / 2), world.width_m, world.height_m, fill=False))
-    for c in world.cylinders:
-        ax.add_patch(Circle((c.x, c.y), c.radius, color="0.6"))
-    for b in world.boxes:
-        ax.add_patch(Polygon(b.corners(), closed=True, color="0.6"))
+    draw_world(ax, world)
     ax.plot(px, py, ".", ms=3, color="tab:red", label=f"{valid.sum()} valid of {len(rev)} samples")
     ax.add_patch(Circle((x, y), 0.177, fill=False, color="tab:blue"))
     ax.arrow(x, y, 0.3 * math.cos(yaw), 0.3 * math.sin(yaw), width=0.02, color="tab:blue")

@@ -112,20 +112,6 @@ def plot_training(out_dir: str | Path) -> list[Path]:
     return made
 
 
-def _draw_world(ax: Any, world: Any) -> None:
-    import matplotlib.patches as mpatches
-
-    hw, hh = world.width_m / 2, world.height_m / 2
-    ax.add_patch(mpatches.Rectangle((-hw, -hh), world.width_m, world.height_m, fill=False, lw=1.5))
-    for c in world.cylinders:
-        ax.add_patch(mpatches.Circle((c.x, c.y), c.radius, color="0.4"))
-    for b in world.boxes:
-        ax.add_patch(mpatches.Polygon(b.corners(), closed=True, color="0.4"))
-    ax.set_xlim(-hw - 0.1, hw + 0.1)
-    ax.set_ylim(-hh - 0.1, hh + 0.1)
-    ax.set_aspect("equal")
-
-
 _COLOURS = {"success": "tab:green", "collision": "tab:red", "timeout": "tab:orange"}
 
 
@@ -135,6 +121,7 @@ def plot_trajectories(results: Sequence[Any], png: str | Path, title: str = "", 
     One panel per distinct world (the first `max_panels`); colour by outcome; start marked by a dot,
     goal by a star with the goal radius.
     """
+    from sim.world.draw import draw_world
     from sim.world.world import load_world
 
     recorded = [r for r in results if getattr(r, "trajectory", None) is not None]
@@ -151,7 +138,7 @@ def plot_trajectories(results: Sequence[Any], png: str | Path, title: str = "", 
         ax.axis("off")
     for ax, name in zip(axes.ravel(), names):
         try:
-            _draw_world(ax, load_world(name))
+            draw_world(ax, load_world(name))
         except Exception:  # a world given by a file that moved: draw the paths alone
             ax.set_aspect("equal")
         for r in (r for r in recorded if r.world == name):

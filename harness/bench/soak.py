@@ -365,7 +365,8 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--minutes", type=float, default=3.0, help="how long the daemon runs (default 3)")
     ap.add_argument("--seed", type=int, default=3, help="emulator seed (noise, fault bytes) and goal draw")
-    ap.add_argument("--world", default="paper", help="paper, random:SEED or a world file (default paper)")
+    ap.add_argument("--world", default="paper",
+                    help="paper, random:SEED, a family NAME:SEED (docs/worlds.md) or a world file (default paper)")
     ap.add_argument("--model", default=str(DEFAULT_MODEL))
     ap.add_argument("--json", metavar="OUT", help="write the summary and the samples here")
     ap.add_argument("--sample-s", type=float, default=5.0, help="seconds between /proc samples (default 5)")

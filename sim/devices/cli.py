@@ -73,7 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Serve an emulated RPLidar (and Kobuki base) on ptys, driven by one simulated robot. "
         'Prints one JSON line, {"lidar": PATH, "base": PATH}, then serves until SIGINT/SIGTERM.',
     )
-    ap.add_argument("--world", required=True, help="'paper', 'random:SEED' or a TOML world file")
+    ap.add_argument("--world", required=True, help="'paper', 'random:SEED', a family NAME:SEED (rooms, corridor, "
+                    "clutter, maze, crowd; docs/worlds.md) or a TOML world file")
     ap.add_argument("--pose", required=True, type=_pose, help="start pose X,Y,YAW (m, m, rad; world frame)")
     ap.add_argument("--lidar-model", default=None, metavar="NAME",
                     help="lidar model, a device profile: A1M8, A2M8, A2M12, A3M1, C1M1, S2M1 (default A1M8, or "
