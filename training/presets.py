@@ -12,8 +12,9 @@ Presets:
   loss, 3-step returns, reward scaling, larger batch and learning rate, several envs in parallel).
 - `robust`: `fast` plus domain randomisation of the lidar and the base, for the real device.
 - `dqfd`: `fast` seeded with demonstrations of the DWA controller (Deep Q-learning from Demonstrations).
-- `indoor`: `dqfd` with an action table beyond the paper's (ACTION_TABLES["indoor15"]: in-place rotation, a
-  slower speed and a stop), taught by dwa2; chosen by measurement (docs/training.md, "Action tables").
+- `indoor`: `dqfd` with an action table beyond the paper's (ACTION_TABLES["indoor10"]: the paper's five, two slow
+  turns, two rotations in place and a stop), taught by dwa2; chosen by measurement (docs/training.md, "Action
+  tables").
 """
 
 from __future__ import annotations
@@ -35,10 +36,13 @@ ACTION_TABLES: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
     "rot8": ((0.3,) * 5 + (0.0,) * 3, (1.5, 0.75, 0.0, -0.75, -1.5, 1.5, 0.0, -1.5)),
     "grid9": ((0.3,) * 3 + (0.15,) * 3 + (0.0,) * 3, (1.5, 0.0, -1.5) * 3),
     "indoor15": ((0.3,) * 5 + (0.15,) * 5 + (0.0,) * 5, (1.5, 0.75, 0.0, -0.75, -1.5) * 3),
+    "indoor10": ((0.3,) * 5 + (0.15, 0.15, 0.0, 0.0, 0.0), (1.5, 0.75, 0.0, -0.75, -1.5, 0.75, -0.75, 1.5, 0.0, -1.5)),
 }
 """(v_m_s, omega_rad_s) of the candidate action tables measured in docs/training.md ("Action tables"): the paper's
-five; the paper's plus two rotations in place and a stop; v in {0.3, 0.15, 0} x omega in {1.5, 0, -1.5}; and the
-same speeds x the paper's five turn rates. A v = 0 entry is a rotation in place, (0, 0) a stop (runtime/supervisor.py
+five; the paper's plus two rotations in place and a stop; v in {0.3, 0.15, 0} x omega in {1.5, 0, -1.5}; the
+same speeds x the paper's five turn rates; and the paper's five plus slow turns (0.15 m/s, +-0.75 rad/s), rotations
+in place (+-1.5 rad/s) and a stop, the `indoor` preset's (the measurement's best). Action order is fixed: a model's
+outputs are in table order. A v = 0 entry is a rotation in place, (0, 0) a stop (runtime/supervisor.py
 sends both at once). Every rate is within the Kobuki's limits (runtime/body.py: 0.7 m/s, 3.0 rad/s) and the
 supervisor's defaults (0.5 m/s, 2.0 rad/s)."""
 
@@ -334,12 +338,15 @@ class IndoorPreset(DqfdPreset):
 
     name: str = "indoor"
     """Preset name."""
-    v_m_s: tuple[float, ...] = ACTION_TABLES["indoor15"][0]
-    """0.3, 0.15 and 0 m/s (rotation in place; with omega 0 a stop), each with every turn rate below."""
-    omega_rad_s: tuple[float, ...] = ACTION_TABLES["indoor15"][1]
-    """The paper's five turn rates at each speed (the TurtleBot DQN table, docs/paper.md)."""
+    v_m_s: tuple[float, ...] = ACTION_TABLES["indoor10"][0]
+    """The paper's five at 0.3 m/s, two slow turns at 0.15 m/s, two rotations in place and a stop at 0: of the
+    tables measured, the one the dwa2 teacher succeeds most with, without a collision (docs/training.md)."""
+    omega_rad_s: tuple[float, ...] = ACTION_TABLES["indoor10"][1]
+    """+-1.5, +-0.75, 0 at 0.3 m/s (the paper's); +-0.75 at 0.15 m/s; +-1.5 and 0 (the stop) in place."""
     demo_policy: str = "dwa2"
-    """The two-stage DWA over the same table (training/baselines.py), the strongest classical controller here."""
+    """The two-stage DWA over the same table (training/baselines.py), the strongest classical controller here. On
+    a table with slow and v = 0 actions it must score progress per the fastest path, not per metre, or it stalls
+    (docs/training.md, "Action tables")."""
 
 
 PRESETS: dict[str, type[PaperPreset]] = {"paper": PaperPreset, "fast": FastPreset, "robust": RobustPreset,

@@ -24,7 +24,8 @@ from training.export import export_network
 from training.presets import ACTION_TABLES, PaperPreset, get_preset
 
 INDOOR = get_preset("indoor")
-TABLE15 = ActionTable(v_m_s=INDOOR.v_m_s, omega_rad_s=INDOOR.omega_rad_s)
+TABLE15 = ActionTable(*ACTION_TABLES["indoor15"])
+"""v 0.3 / 0.15 / 0 x the paper's five turn rates (a model of it drives the daemon below)."""
 
 
 def test_the_paper_preset_is_unchanged_and_indoor_adds_rotation_slow_and_stop():
@@ -36,11 +37,12 @@ def test_the_paper_preset_is_unchanged_and_indoor_adds_rotation_slow_and_stop():
     assert any(0.0 < v < 0.3 for v, _ in table)  # a slower speed
     assert set(zip(paper.v_m_s, paper.omega_rad_s)) <= table
     assert INDOOR.hidden_sizes == paper.hidden_sizes  # the same network apart from the output size
+    assert (INDOOR.v_m_s, INDOOR.omega_rad_s) == ACTION_TABLES["indoor10"] and INDOOR.demo_policy == "dwa2"
     for v, w in ACTION_TABLES.values():
         assert len(v) == len(w) and max(v) <= 0.5 and max(map(abs, w)) <= 2.0  # the supervisor's default limits
 
 
-@pytest.mark.parametrize("name", ["grid9", "indoor15"])
+@pytest.mark.parametrize("name", ["indoor10", "indoor15"])
 def test_any_table_round_trips_through_export_metadata_and_the_runtime_loader(name, tmp_path):
     v, w = ACTION_TABLES[name]
     preset = get_preset("indoor", v_m_s=v, omega_rad_s=w)
