@@ -19,7 +19,6 @@ and counted once per episode (`stops_by_reason`).
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 from collections import Counter
@@ -189,6 +188,9 @@ def corridor_clearance_m(
         return math.inf
     d = rev.distance_mm
     valid = d > 0
+    reach_mm = _corridor_reach_mm(rev, length_m, half_width_m, travel_m_s, now_s)
+    if reach_mm is not None:
+        valid &= d <= reach_mm
     if not valid.any():
         return math.inf
     r = d[valid] * 0.001
@@ -205,6 +207,23 @@ def corridor_clearance_m(
     x_now = x - travel_m_s * age_s
     inside = (x > 0) & (x_now < length_m) & (np.abs(y) < half_width_m)
     return float(x_now[inside].min()) if inside.any() else math.inf
+
+
+def _corridor_reach_mm(rev: Revolution, length_m: float, half_width_m: float, travel_m_s: float,
+                       now_s: float | None) -> float | None:
+    """A distance (mm) beyond which no return can be inside the corridor, or None when there is no such bound.
+
+    A return inside has x > 0, x - travel * age < length and |y| < half_width, so x < length + travel *
+    max_age and r^2 = x^2 + y^2 < (length + travel * max_age)^2 + half_width^2. Returns beyond that never count;
+    dropping them first (most of a revolution, for the short corridors of a decision) leaves the trigonometry
+    below to the few that may, with the same result. The bound has a margin (1% and 1 mm) for rounding."""
+    max_age_s = 0.0
+    if now_s is not None and travel_m_s > 0 and rev.t_s.size:
+        max_age_s = max(now_s - float(rev.t_s.min()), 0.0)
+    reach_m = math.hypot(length_m + travel_m_s * max_age_s, half_width_m)
+    if not math.isfinite(reach_m):
+        return None
+    return reach_m * 1010.0 + 1.0
 
 
 def corridor_is_clear(
@@ -364,9 +383,9 @@ class Supervisor:
 
     def stopping(self, now: float, period_s: float, base_decel_m_s2: float | None = None) -> StoppingModel:
         """The stopping model of a decision at `now` (the base's speed bound included)."""
-        model = stopping_model(self.s, now_s=now, period_s=period_s, base_decel_m_s2=base_decel_m_s2)
-        self._decel_m_s2 = model.decel_m_s2
-        return dataclasses.replace(model, base_speed_m_s=self._base_speed_m_s(now))
+        self._decel_m_s2 = float(self.s.base_decel_m_s2 or base_decel_m_s2 or UNDECLARED_DECEL_M_S2)
+        return stopping_model(self.s, now_s=now, period_s=period_s, base_decel_m_s2=base_decel_m_s2,
+                              base_speed_m_s=self._base_speed_m_s(now))
 
     def _base_speed_m_s(self, now: float) -> float:
         """The fastest the base may be moving at `now`: it moves toward each command and brakes at no less
