@@ -109,7 +109,9 @@ def family_metrics(results: list[EpisodeResult]) -> dict[str, Any]:
     m = summarise(results)
     succ = [r for r in results if r.outcome == "success"]
     shortest = [getattr(r, "shortest_path_m", None) for r in succ]
-    if succ and all(s for s in shortest):
+    if not succ:
+        m["path_ratio_basis"] = None  # no success, no ratio
+    elif all(s for s in shortest):
         m["mean_path_ratio"] = sum(r.path_length_m / s for r, s in zip(succ, shortest)) / len(succ)
         m["path_ratio_basis"] = "grid shortest path"
     else:
@@ -218,7 +220,7 @@ def format_suite(metrics: dict[str, dict[str, dict[str, Any]]], paired: dict[str
             lines.append(f"{f:<10} {name:<22} {_f(m['success_rate'], '.3f'):>7} {_f(m['collision_rate'], '.3f'):>6} "
                          f"{_f(m['collision_mover_rate'], '.3f'):>6} {_f(m['timeout_rate'], '.3f'):>7} "
                          f"{_f(m['mean_steps_to_goal'], '.1f'):>6} {_f(m['mean_path_ratio'], '.3f'):>6}")
-    bases = sorted({m["path_ratio_basis"] for per in metrics.values() for m in per.values()})
+    bases = sorted({m["path_ratio_basis"] for per in metrics.values() for m in per.values()} - {None}) or ["n/a"]
     lines.append(f"path: driven length / {' or '.join(bases)} (successes); coll: static, mover: a mover's")
     for other, per in paired.items():
         lines.append(f"paired success, {first} vs {other} (McNemar exact; only-{first} / only-{other} episodes):")

@@ -137,6 +137,6 @@ def test_every_family_of_the_suite_runs(tmp_path, capsys):
     for f in SUITES["indoor"][2:]:  # the indoor families: a world of the family, its path over the grid's
         (e,) = d["per_episode"]["dwa"][f]
         assert e["world"] == world_spec(f, 0) and e["shortest_path_m"] > 0
-        assert d["metrics"]["dwa"][f]["path_ratio_basis"] in ("grid shortest path", "straight line")
+        assert d["metrics"]["dwa"][f]["path_ratio_basis"] in ("grid shortest path", None)  # None: no success
     table = capsys.readouterr().out
     assert all(f in table for f in SUITES["indoor"])
