@@ -85,6 +85,11 @@ class DWAPolicy:
                 self._paths.append((i, np.concatenate([x1, x1[-1] + c * x2 - s * y2]),
                                     np.concatenate([y1, y1[-1] + s * x2 + c * y2]),
                                     np.concatenate([th1, th1[-1] + th2]), length1 + v * self.second_stage_s))
+        # progress is scored per the fastest path's length, not per each path's own: with every action at one
+        # speed (the paper's table) that is the same ranking; with slow actions, rotations in place and a stop
+        # (the indoor tables) a path's own length would reward crawling (measured: dwa2 stalls on indoor10)
+        fastest_m = max(p[4] for p in self._paths)
+        self._paths = [(i, x, y, th, fastest_m) for i, x, y, th, _ in self._paths]
 
     def act(self, obs: np.ndarray) -> tuple[int, np.ndarray]:
         angles, ranges, goal_d, goal_h = decode_observation(obs, self.contract)

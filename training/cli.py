@@ -16,11 +16,15 @@ __all__ = ["train_command", "evaluate_command", "export_command"]
 
 
 def _world_arg(text: str) -> str:
-    """'paper', 'random', 'mix', 'random:SEED' or an existing TOML file."""
-    if text in ("paper", "random", "mix") or text.startswith("random:"):
+    """'paper', 'random', 'mix', 'random:SEED', a family NAME or NAME:SEED (docs/worlds.md) or an existing TOML
+    file; load_world gives a family's one-line errors (an unknown name, a seed that is not an integer)."""
+    from sim.world.world import family_names
+
+    if text in ("paper", "random", "mix") or text.startswith("random:") or text.split(":", 1)[0] in family_names():
         return text
     if not Path(text).is_file():
-        raise argparse.ArgumentTypeError(f"world {text!r}: not 'paper', 'random', 'mix' nor an existing file")
+        raise argparse.ArgumentTypeError(f"world {text!r}: not 'paper', 'random', 'mix', a family "
+                                         f"({', '.join(family_names())}) nor an existing file")
     return text
 
 

@@ -241,7 +241,10 @@ def _stopping_at(revolution: Revolution, settings: SupervisorSettings, *, decel_
 
 
 def summarise(results: list[EpisodeResult]) -> dict[str, Any]:
-    """The metrics of a list of episodes (rates in [0, 1]; means over successes, None without any)."""
+    """The metrics of a list of episodes (rates in [0, 1]; means over successes, None without any).
+
+    collision_rate counts every collision, a mover's included (so success + collision + timeout = 1 and
+    training's checkpoint selection sees them); the indoor suite shows the static and the mover parts apart."""
     n = len(results)
     if n == 0:
         raise ValueError("no episodes to summarise")
@@ -254,7 +257,7 @@ def summarise(results: list[EpisodeResult]) -> dict[str, Any]:
     return {
         "episodes": n,
         "success_rate": rate("success"),
-        "collision_rate": rate("collision"),
+        "collision_rate": rate("collision") + rate("collision_mover"),
         "timeout_rate": rate("timeout"),
         "mean_steps_to_goal": float(np.mean([r.steps for r in succ])) if succ else None,
         "mean_path_ratio": float(np.mean(ratios)) if ratios else None,

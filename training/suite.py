@@ -117,6 +117,7 @@ def family_metrics(results: list[EpisodeResult]) -> dict[str, Any]:
     else:
         m["path_ratio_basis"] = "straight line"
     m["collision_mover_rate"] = sum(r.outcome == "collision_mover" for r in results) / len(results)
+    m["collision_static_rate"] = sum(r.outcome == "collision" for r in results) / len(results)
     return m
 
 
@@ -217,7 +218,8 @@ def format_suite(metrics: dict[str, dict[str, dict[str, Any]]], paired: dict[str
     for f in families:
         for name in metrics:
             m = metrics[name][f]
-            lines.append(f"{f:<10} {name:<22} {_f(m['success_rate'], '.3f'):>7} {_f(m['collision_rate'], '.3f'):>6} "
+            lines.append(f"{f:<10} {name:<22} {_f(m['success_rate'], '.3f'):>7} "
+                         f"{_f(m['collision_static_rate'], '.3f'):>6} "
                          f"{_f(m['collision_mover_rate'], '.3f'):>6} {_f(m['timeout_rate'], '.3f'):>7} "
                          f"{_f(m['mean_steps_to_goal'], '.1f'):>6} {_f(m['mean_path_ratio'], '.3f'):>6}")
     bases = sorted({m["path_ratio_basis"] for per in metrics.values() for m in per.values()} - {None}) or ["n/a"]

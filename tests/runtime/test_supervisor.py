@@ -333,14 +333,14 @@ def test_the_corridor_is_checked_on_the_command_as_it_is_sent():
         "too_close"
 
 
-def test_a_turn_in_place_the_acceleration_limit_keeps_rolling_is_judged_as_sent():
-    # driving at 0.5, the policy asks to turn in place (a pure rotation sweeps nothing): the limit sends
-    # (0.25, 0.5), and that still rolls into the return ahead
+def test_a_turn_in_place_goes_out_at_v_0_at_once():
+    # driving at 0.5, a turn in place is sent as (0, 0.5) at once, as a stop is (the base brakes as for a
+    # stop, and a pure rotation sweeps nothing), not ramped into (0.25, 0.5), which would roll into the return
     s = sup()
     driving(s, (0.5, 0.0))
     v = s.decide(10.13, view(), revolution([(0.30, 0.0)], t=10.125), 1, OK_BASE, (0.0, 0.5),
                  base_decel_m_s2=KOBUKI_DECEL)
-    assert v.stop_reason == "too_close" and v.proposed == (0.0, 0.5)
+    assert not v.is_stop and (v.v_m_s, v.omega_rad_s) == (0.0, 0.5)
 
 
 def test_a_turn_the_alpha_limit_cuts_short_is_judged_as_sent():
