@@ -72,7 +72,10 @@ BACKSTEP_MAX_DEG = 45.0
 REARM_DEG = 45.0
 """After a close the window re-arms once a sample's angle lies more than this from the close threshold, on
 either side: far beyond any backward jump, far short of the next revolution's close."""
-
+SCALAR_BLOCK_MAX = 16
+"""`WindowCloser.first_close` takes a block of at most this many samples one by one (`feed`): the array path
+costs a fixed ~25 numpy calls whatever the block holds, about as much as 15 samples one by one (measured on the
+shared 2-core machine, benchmarks/results/2026-12-17-latency.txt), and the reader's fine reads hold ~8."""
 
 def close_margin_deg(profile: LidarProfile) -> float:
     """Degrees the encoder must be past the FOV's last edge before every sample binning into it has come:
@@ -281,15 +284,16 @@ class WindowCloser:
                     new_scan: np.ndarray | None = None) -> int:
         """Index of the first sample of the block that closes the window, or -1. The state advances through
         that sample (or the whole block when none closes): feed the rest of the block again to go on."""
-        a = self.window.swept_deg_array(np.asarray(angle_deg, np.float64).ravel(),
-                                        np.asarray(distance_mm, np.float64).ravel())
-        n = a.shape[0]
+        raw_a = np.asarray(angle_deg, np.float64).ravel()
+        raw_d = np.asarray(distance_mm, np.float64).ravel()
+        n = raw_a.shape[0]
+        if n <= SCALAR_BLOCK_MAX:  # a few samples (the reader's fine reads): the per-sample path is cheaper
+            return self._first_close_scalar(raw_a, raw_d, None if new_scan is None else
+                                            np.asarray(new_scan, bool).ravel())
+        a = self.window.swept_deg_array(raw_a, raw_d)
         flags = np.zeros(n, bool) if new_scan is None else np.asarray(new_scan, bool).ravel()
-        if n == 0:
-            return -1
         if not np.isfinite(a).all():  # rare (garbage): the scalar path skips them exactly as feed does
-            return self._first_close_scalar(np.asarray(angle_deg, np.float64).ravel(),
-                                            np.asarray(distance_mm, np.float64).ravel(), flags)
+            return self._first_close_scalar(raw_a, raw_d, flags)
         if self.window.full:
             hits = np.flatnonzero(flags)
             k = int(hits[0]) if hits.size else -1
@@ -321,8 +325,9 @@ class WindowCloser:
         self.closes += 1
         return k
 
-    def _first_close_scalar(self, a: np.ndarray, d: np.ndarray, flags: np.ndarray) -> int:
-        for i in range(a.shape[0]):
-            if self.feed(a[i], d[i], bool(flags[i])):
+    def _first_close_scalar(self, a: np.ndarray, d: np.ndarray, flags: np.ndarray | None) -> int:
+        feed = self.feed
+        for i, (ai, di) in enumerate(zip(a.tolist(), d.tolist())):
+            if feed(ai, di, False if flags is None else bool(flags[i])):
                 return i
         return -1
