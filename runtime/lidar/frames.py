@@ -23,6 +23,7 @@ __all__ = ["DecodedFrames", "FrameDecoder", "LegacyScanDecoder", "DECODERS", "de
            "BREAK_CHECKSUM", "BREAK_SYNC", "BREAK_NEW_SCAN"]
 
 FRAME_LEN = SAMPLE_LEN
+_FRAME_DTYPE = np.dtype([("b0", np.uint8), ("angle", "<u2"), ("distance", "<u2")])
 
 BREAK_CHECKSUM = "checksum"
 """A frame failed its checksum and was dropped (with the samples that needed it): the revolution in progress
@@ -82,13 +83,16 @@ def decode_frames(data: bytes | bytearray | memoryview) -> DecodedFrames:
     """Decode the whole legacy 5-byte frames at the start of `data` (a trailing partial frame is ignored),
     exactly as `rplidar._process_scan` decodes each one."""
     n = len(data) // FRAME_LEN
-    a = np.frombuffer(data, dtype=np.uint8, count=n * FRAME_LEN).reshape(n, FRAME_LEN)
-    b0 = a[:, 0]
+    # one record per frame: byte 0, then the angle word (check bit + q6 << 1) and the distance word (q2),
+    # little-endian: fewer array operations than byte by byte (a block's decoding is mostly their overhead)
+    rec = np.frombuffer(data, dtype=_FRAME_DTYPE, count=n)
+    b0 = rec["b0"]
     s = b0 & 1
     inv = (b0 >> 1) & 1
     flag_bad = s == inv
-    check_bad = (a[:, 1] & 1) != 1
-    q6 = (a[:, 1] >> 1).astype(np.int32) + (a[:, 2].astype(np.int32) << 7)
+    angle_word = rec["angle"]
+    check_bad = (angle_word & 1) == 0
+    q6 = angle_word >> 1
     angle_bad = q6 >= ANGLE_Q6_FULL_TURN
     bad = flag_bad | check_bad | angle_bad
     first_bad, reason = n, ""
@@ -104,7 +108,7 @@ def decode_frames(data: bytes | bytearray | memoryview) -> DecodedFrames:
         new_scan=s.astype(bool),
         quality=(b0 >> 2).astype(np.int16),
         angle_deg=q6 / 64.0,
-        distance_mm=(a[:, 3].astype(np.int32) + (a[:, 4].astype(np.int32) << 8)) / 4.0,
+        distance_mm=rec["distance"] / 4.0,
         first_bad=first_bad,
         bad_reason=reason,
     )
