@@ -433,7 +433,15 @@ class Device:
         return setup
 
     def _start_scan(self, setup: LidarSetup) -> LidarSetup:
-        """Start the setup's scan; a mode the device refuses falls back to legacy SCAN (the setup returned)."""
+        """Start the setup's scan; a mode the device refuses twice falls back to legacy SCAN (the setup
+        returned). Twice: one garbled answer descriptor (a flipped bit on the line) is not a refusal, and a
+        fallback lasts as long as the connection."""
+        try:
+            self.start_scan(setup)
+            return setup
+        except ModeRejected as e:
+            log.warning("lidar: the %s mode's start was answered %s: asking once more", setup.mode.name, e)
+            self.stop()
         try:
             self.start_scan(setup)
             return setup

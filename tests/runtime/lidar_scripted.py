@@ -38,7 +38,8 @@ class ScriptedLidar:
     conf: overrides of GET_LIDAR_CONF answers, {(conf type, mode id or None): the whole answer body (the
     echoed type included) | Raw(bytes) | NO_ANSWER | None (the profile's) | a callable (type, mode id) -> one
     of those}; the rest is the profile's.
-    express: {working_mode: the 7 reply bytes | NO_ANSWER}; default: the mode's descriptor, and no frames.
+    express: {working_mode: the 7 reply bytes | NO_ANSWER | None (the mode's own) | a list of those, answered in
+    turn (the last one from then on)}; default: the mode's descriptor, and no frames.
     """
 
     def __init__(self, profile: LidarProfile | str = "A1M8", *, conf: dict | None = None,
@@ -120,6 +121,8 @@ class ScriptedLidar:
         elif cmd == p.EXPRESS_SCAN:
             mode = req.payload[0]
             reply = self.express.get(mode)
+            if isinstance(reply, list):  # successive answers, the last one kept
+                reply = reply.pop(0) if len(reply) > 1 else reply[0]
             if reply is NO_ANSWER:
                 return
             if reply is None:

@@ -420,7 +420,8 @@ def test_a_mode_the_device_refuses_falls_back_to_legacy_scan_said_once(caplog):
         assert r.setup.mode.name == "Standard" and "Sensitivity mode was refused" in r.setup.fallback
         assert r.faults["lidar_mode_fallback"] == 1 and r.state == "ok"
         log = list(run.lidar.request_log)
-        assert log.count("EXPRESS_SCAN 3") == 1 and log.index("SCAN") > log.index("EXPRESS_SCAN 3")
+        # asked twice (one garbled descriptor is not a refusal), then legacy SCAN
+        assert log.count("EXPRESS_SCAN 3") == 2 and log.index("SCAN") > log.index("EXPRESS_SCAN 3")
     assert sum("falling back to legacy SCAN" in m for m in caplog.messages) == 1
 
 
@@ -429,7 +430,16 @@ def test_an_express_scan_answered_with_no_or_another_descriptor_falls_back(reply
     with ScriptedLidar("A1M8", express={3: reply}) as dev, reader_on(dev) as r:
         assert r.wait_ready(10.0), r.last_error
         assert r.setup.mode.name == "Standard" and "refused" in r.setup.fallback
-        assert dev.count("EXPRESS_SCAN 3") == 1 and dev.count("SCAN") == 1
+        assert dev.count("EXPRESS_SCAN 3") == 2 and dev.count("SCAN") == 1
+
+
+def test_one_garbled_express_scan_answer_is_asked_again_not_a_fallback():
+    # a flipped bit in the answer descriptor once: the second EXPRESS_SCAN starts the mode, no fallback
+    # (the scripted device sends no frames after it: what is judged is the start)
+    with ScriptedLidar("A1M8", express={3: [bytes.fromhex("a55a0500004081"), None]}) as dev, reader_on(dev) as r:
+        waits.wait_until(lambda: dev.count("EXPRESS_SCAN 3") >= 2 and r.setup is not None, what="the second start")
+        assert r.setup.mode.name == "Sensitivity" and not r.setup.fallback and r.faults["lidar_mode_fallback"] == 0
+        assert dev.count("SCAN") == 0
 
 
 def test_a_mode_list_garbled_on_the_line_is_asked_again_not_given_up_on():
