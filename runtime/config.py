@@ -35,9 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import tomllib
-
-from runtime.files import InputFileError, file_kind, read_bounded
+from runtime.files import InputFileError, TomlError, file_kind, parse_toml, read_bounded
 
 __all__ = [
     "ConfigError",
@@ -323,11 +321,9 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
         except UnicodeDecodeError as e:
             raise ConfigError(f"{where}: not UTF-8 text (byte {e.start})") from None
         try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as e:
+            data = parse_toml(text)
+        except TomlError as e:
             raise ConfigError(f"{where}: not valid TOML: {e}") from None
-        except (ValueError, RecursionError) as e:  # an integer too long to convert, arrays nested too deep
-            raise ConfigError(f"{where}: not valid TOML: {type(e).__name__}: {str(e)[:200]}") from None
     for key, value in (overrides or {}).items():
         if value is None:
             continue

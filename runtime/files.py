@@ -14,9 +14,12 @@ from __future__ import annotations
 
 import os
 import stat
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
-__all__ = ["InputFileError", "InputFileMissing", "open_regular", "read_bounded", "describe_size", "file_kind"]
+import tomllib
+
+__all__ = ["InputFileError", "InputFileMissing", "TomlError", "open_regular", "read_bounded", "parse_toml",
+           "describe_size", "file_kind"]
 
 
 class InputFileError(ValueError):
@@ -25,6 +28,21 @@ class InputFileError(ValueError):
 
 class InputFileMissing(InputFileError):
     """The path names nothing (a caller may suggest what it expected instead)."""
+
+
+class TomlError(ValueError):
+    """Text tomllib refuses, in any of its ways (the reason; callers add "not valid TOML" and the file)."""
+
+
+def parse_toml(text: str) -> dict[str, Any]:
+    """tomllib.loads, every refusal a TomlError: a syntax error, and the plain ValueError of an integer too
+    long to convert or the RecursionError of arrays nested too deep, which tomllib does not turn into one."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise TomlError(str(e)) from None
+    except (ValueError, RecursionError) as e:
+        raise TomlError(f"{type(e).__name__}: {str(e)[:200]}") from None
 
 
 _KINDS = (

@@ -28,9 +28,7 @@ import dataclasses
 import math
 from pathlib import Path
 
-import tomllib
-
-from runtime.files import InputFileError, read_bounded
+from runtime.files import InputFileError, TomlError, parse_toml, read_bounded
 from runtime.lidar.profiles import PROFILES, LidarProfile
 from sim.lidar.model import LidarOptions
 
@@ -123,8 +121,8 @@ def load_lidar_profile(path: str | Path) -> tuple[LidarProfile, LidarOptions]:
     except UnicodeDecodeError as e:
         raise LidarProfileError(f"{where}: lidar profile: not UTF-8 text (byte {e.start})") from None
     try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
+        doc = parse_toml(text)
+    except TomlError as e:
         raise LidarProfileError(f"{where}: not valid TOML: {e}") from None
     extra = [k for k in doc if k not in ("lidar", "fit")]
     if extra:

@@ -288,3 +288,12 @@ def test_the_records_device_first_from_what_the_device_said(setup, config, contr
     from sim.lidar.calibrate import record_device
 
     assert record_device({"config": {"lidar": config}}, setup, contract) == want
+
+
+def test_a_profile_with_arrays_nested_too_deep_is_a_one_line_error(tmp_path):
+    from sim.lidar.calibrated import LidarProfileError, load_lidar_profile
+
+    deep = tmp_path / "deep.toml"
+    deep.write_text("[lidar]\nx = " + "[" * 2000 + "]" * 2000 + "\n", encoding="utf-8")
+    with pytest.raises(LidarProfileError, match=r"deep.toml: not valid TOML: RecursionError"):
+        load_lidar_profile(deep)
