@@ -41,9 +41,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import tomllib
 
-from runtime.files import InputFileError, InputFileMissing, read_bounded
+from runtime.files import InputFileError, InputFileMissing, TomlError, parse_toml, read_bounded
 from sim.world.movers import Mover
 
 __all__ = [
@@ -332,8 +331,8 @@ def load_world(spec: str | Path) -> World:
 
 def parse_world(text: str, filename: str = "<world>", name: str = "world") -> World:
     try:
-        data = tomllib.loads(text)
-    except ValueError as e:  # TOMLDecodeError, or tomllib's plain ValueError for an integer of > 4300 digits
+        data = parse_toml(text)
+    except TomlError as e:  # a syntax error, an integer of > 4300 digits, arrays nested too deep
         m = re.search(r"line (\d+)", str(e))
         line = m.group(1) if m else "?"
         raise WorldError(f"{filename}:{line}: TOML syntax error: {e}") from None

@@ -118,3 +118,8 @@ def test_a_world_file_over_the_size_limit_is_refused(tmp_path):
     (tmp_path / "bin.toml").write_bytes(b"[room]\nwidth = 4.0\n\xff\n")
     with pytest.raises(WorldError, match="not UTF-8 text"):
         load_world(tmp_path / "bin.toml")
+
+
+def test_a_world_with_arrays_nested_too_deep_is_a_one_line_error():
+    with pytest.raises(WorldError, match=r"w.toml:\?: TOML syntax error: RecursionError"):
+        parse_world("[room]\nwidth = " + "[" * 2000 + "]" * 2000 + "\n", "w.toml")
