@@ -574,13 +574,15 @@ class Daemon:
         base.hold_io(False)
         self.decisions += 1
         latency_ms = None
+        stages_ms: dict[str, float] = {}
         if t_written is not None:
             latency_ms = (t_written - rev.t_complete_s) * 1000.0
             self.latency.add(latency_ms)
-            for k, dt in zip(STAGES, (upd.t_published_s - rev.t_complete_s, t_wake - upd.t_published_s,
-                                      t_obs - t_wake, t_policy - t_obs, t_verdict - t_policy,
-                                      t_written - t_verdict)):
-                self._stages[k].add(dt * 1000.0)
+            stages_ms = {k: dt * 1000.0 for k, dt in zip(STAGES, (
+                upd.t_published_s - rev.t_complete_s, t_wake - upd.t_published_s, t_obs - t_wake,
+                t_policy - t_obs, t_verdict - t_policy, t_written - t_verdict))}
+            for k, ms in stages_ms.items():
+                self._stages[k].add(ms)
             self.commands_sent += 1
             if self.first_command_t is None:
                 self.first_command_t = t_written
@@ -591,16 +593,12 @@ class Daemon:
         else:
             self.unsent += 1
         if self.sinks:
-            stages = {} if latency_ms is None else {
-                k: v * 1000.0 for k, v in zip(STAGES, (upd.t_published_s - rev.t_complete_s, t_wake - upd.t_published_s,
-                                                       t_obs - t_wake, t_policy - t_obs, t_verdict - t_policy,
-                                                       t_written - t_verdict))}
             frame = DecisionFrame(
                 i=self.decisions - 1, t_s=rev.t_complete_s, seq=upd.seq, generation=upd.generation, revolution=rev,
                 new_scan=getattr(rev, "new_scan", None), obs=obs, n_bins=spec.n_bins, pose=pose, goal_xy=goal,
                 action=action, q=q, proposed=proposed, command=(verdict.v_m_s, verdict.omega_rad_s),
                 stop=None if verdict.stop_reason is None else str(verdict.stop_reason), latency_ms=latency_ms,
-                stages_ms=stages, t_written_s=t_written)
+                stages_ms=stages_ms, t_written_s=t_written)
             self._sinks_call("decision", frame)
             self._note_events(t_verdict)
             if self.recorder is not None and self.recorder.failed:
